@@ -1,0 +1,302 @@
+"""Typed, frozen configuration loaded from TOML, with range checks that name file, key and range.
+
+A calibration file (one per drone, see calibration/README.md) has one table per component:
+[airframe], [camera], [mavlink], [flight], [safety], [mpc], [policy], [logging], [sim]. Every
+field below carries its unit in its name and its allowed range in `spec(...)`; unknown keys are
+an error, so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10 (Jetson images)
+    import tomli as tomllib
+
+
+class ConfigError(ValueError):
+    """A config file is unreadable, has an unknown key, a wrong type or an out-of-range value."""
+
+
+def spec(default: Any, lo: float | None = None, hi: float | None = None, doc: str = "",
+         choices: tuple[str, ...] | None = None, length: int | None = None) -> Any:
+    """A dataclass field with its allowed range (inclusive), choices or list length."""
+    meta = {"lo": lo, "hi": hi, "doc": doc, "choices": choices, "length": length}
+    if isinstance(default, (list, tuple)):
+        return field(default_factory=lambda d=tuple(default): d, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class AirframeConfig:
+    """Physical airframe: mass, thrust model, limits (the MPC and the sim quadrotor both use it)."""
+
+    mass_kg: float = spec(0.8, 0.05, 50.0, "take-off mass")
+    hover_thrust: float = spec(0.5, 0.05, 0.95, "normalised thrust 0..1 that hovers (PX4 MPC_THR_HOVER)")
+    thrust_to_weight: float = spec(3.0, 1.2, 10.0, "max collective thrust / weight")
+    thrust_curve_quadratic: float = spec(0.0, 0.0, 1.0,
+                                         "thrust = T_max*((1-k)*u + k*u^2), k as PX4 THR_MDL_FAC")
+    motor_time_constant_s: float = spec(0.03, 0.0, 0.5, "first-order thrust lag")
+    drag_coeff_per_s: tuple[float, float, float] = spec((0.3, 0.3, 0.5), 0.0, 5.0,
+                                                        "linear drag per unit mass, body x,y,z", length=3)
+    inertia_kg_m2: tuple[float, float, float] = spec((0.004, 0.004, 0.007), 1e-5, 10.0,
+                                                     "principal inertia, body x,y,z", length=3)
+    max_rate_rad_s: float = spec(4.0, 0.1, 20.0, "roll/pitch body-rate limit")
+    max_yaw_rate_rad_s: float = spec(2.0, 0.1, 10.0, "yaw body-rate limit")
+    max_tilt_deg: float = spec(40.0, 5.0, 80.0, "tilt limit from vertical")
+    radius_m: float = spec(0.2, 0.05, 2.0, "collision radius of the airframe (props included)")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Depth camera intrinsics (pinhole, pixels) and its mounting on the body."""
+
+    model: str = spec("d435i", doc="camera kind", choices=("d435i", "training", "sim"))
+    serial: str = spec("", doc="RealSense serial number; empty = first device found")
+    width_px: int = spec(848, 32, 4096, "image width")
+    height_px: int = spec(480, 32, 4096, "image height")
+    fx_px: float = spec(425.0, 10.0, 10000.0, "focal length x")
+    fy_px: float = spec(425.0, 10.0, 10000.0, "focal length y")
+    cx_px: float = spec(424.0, 0.0, 4096.0, "principal point x")
+    cy_px: float = spec(240.0, 0.0, 4096.0, "principal point y")
+    fps_hz: int = spec(30, 1, 300, "frame rate")
+    depth_min_m: float = spec(0.2, 0.0, 5.0, "nearest valid depth")
+    depth_max_m: float = spec(10.0, 1.0, 65.0, "farthest valid depth")
+    baseline_m: float = spec(0.05, 0.001, 1.0, "stereo baseline (D435i: 50 mm)")
+    position_body_m: tuple[float, float, float] = spec((0.1, 0.0, 0.0), -2.0, 2.0,
+                                                       "camera origin in body FLU", length=3)
+    rpy_body_deg: tuple[float, float, float] = spec((0.0, 0.0, 0.0), -180.0, 180.0,
+                                                    "camera (x forward) roll, pitch, yaw in body FLU; "
+                                                    "+pitch tilts the view down", length=3)
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    """The link to the autopilot."""
+
+    url: str = spec("udpin:127.0.0.1:14540", doc="pymavlink connection string (udpin:, udpout:, serial dev)")
+    baud: int = spec(921600, 9600, 3000000, "serial baud rate")
+    autopilot: str = spec("auto", doc="dialect; auto = from the heartbeat", choices=("auto", "px4", "ardupilot"))
+    source_system: int = spec(1, 1, 255, "our MAVLink system id (same vehicle as the autopilot)")
+    source_component: int = spec(191, 1, 255, "our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)")
+    target_system: int = spec(1, 1, 255, "autopilot system id")
+    target_component: int = spec(1, 0, 255, "autopilot component id")
+    heartbeat_hz: float = spec(1.0, 0.5, 10.0, "our heartbeat rate")
+    signing_key_file: str = spec("", doc="MAVLink 2 signing secret (32 bytes, mode 0600); empty = off")
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    """Mission and loop timing."""
+
+    setpoint_rate_hz: float = spec(100.0, 50.0, 500.0, "MPC + setpoint rate")
+    policy_period_s: float = spec(0.1, 0.02, 1.0, "policy step (training sim_dt; LSTM horizon depends on it)")
+    mission_altitude_m: float = spec(2.5, 0.5, 50.0, "take-off altitude above home")
+    goal_tolerance_m: float = spec(0.8, 0.1, 10.0, "horizontal distance that counts as arrived")
+    takeoff_speed_m_s: float = spec(1.0, 0.2, 5.0, "climb speed during take-off")
+    max_speed_m_s: float = spec(6.0, 0.5, 20.0, "hard horizontal speed limit")
+    mission_timeout_s: float = spec(100.0, 5.0, 3600.0, "abort the avoidance phase after this")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Failsafe thresholds (safety.py)."""
+
+    depth_stale_s: float = spec(0.3, 0.05, 5.0, "no new depth for this long -> brake to hover")
+    telemetry_stale_s: float = spec(0.5, 0.05, 5.0, "no telemetry for this long -> hand over to autopilot")
+    geofence_radius_m: float = spec(100.0, 1.0, 10000.0, "horizontal distance from home")
+    geofence_max_alt_m: float = spec(20.0, 1.0, 500.0, "altitude above home")
+    geofence_min_alt_m: float = spec(0.3, 0.0, 10.0, "lowest altitude while avoiding")
+    battery_low_v: float = spec(13.6, 0.0, 60.0, "land below this pack voltage")
+    battery_low_pct: float = spec(20.0, 0.0, 100.0, "land below this remaining charge")
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """The acceleration -> rates/thrust MPC (mpc.py)."""
+
+    horizon_steps: int = spec(20, 5, 100, "shooting intervals")
+    horizon_s: float = spec(1.0, 0.1, 5.0, "prediction horizon")
+    solve_deadline_ms: float = spec(5.0, 0.5, 50.0, "a slower solve uses the geometric fallback")
+    weight_accel: float = spec(10.0, 0.0, 1e4, "acceleration tracking")
+    weight_vel: float = spec(1.0, 0.0, 1e4, "tracking of the velocity the acceleration implies")
+    weight_yaw_rate: float = spec(5.0, 0.0, 1e4, "yaw-rate tracking")
+    weight_rate: float = spec(0.1, 0.0, 1e4, "body-rate effort")
+    weight_smooth: float = spec(0.5, 0.0, 1e4, "input change between steps")
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """ONNX Runtime execution of the model."""
+
+    model_dir: str = spec("models/default", doc="model folder with manifest.json (relative to the package root or absolute)")
+    providers: tuple[str, ...] = spec(("CPUExecutionProvider",),
+                                      doc="ONNX Runtime providers in order of preference")
+    intra_op_threads: int = spec(1, 1, 64, "ONNX Runtime intra-op threads")
+    gravity_align: bool = spec(False, doc="re-project depth into a level virtual camera")
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    """MCAP flight logs."""
+
+    directory: str = spec("logs", doc="where flight logs go")
+    flush_period_s: float = spec(1.0, 0.05, 60.0, "a killed process loses at most this much")
+    depth_rate_hz: float = spec(10.0, 0.0, 30.0, "depth images logged per second")
+    recon_rate_hz: float = spec(1.0, 0.0, 10.0, "decoder reconstructions logged per second; 0 = off")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The simulated autopilot and camera (sim_bridge)."""
+
+    physics_rate_hz: float = spec(500.0, 500.0, 5000.0, "integration rate")
+    telemetry_rate_hz: float = spec(50.0, 50.0, 250.0, "attitude / IMU stream rate")
+    depth_noise: str = spec("parametric", doc="stereo error model", choices=("off", "parametric", "sgm"))
+    battery_cells: int = spec(4, 1, 14, "LiPo cells in series")
+    battery_capacity_mah: float = spec(1500.0, 100.0, 50000.0, "pack capacity")
+    seed: int = spec(0, 0, 2**31 - 1, "noise seed")
+
+
+@dataclass(frozen=True)
+class DroneConfig:
+    """One drone: the whole calibration file."""
+
+    name: str = spec("drone", doc="a name for logs")
+    airframe: AirframeConfig = field(default_factory=AirframeConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
+    flight: FlightConfig = field(default_factory=FlightConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    mpc: MpcConfig = field(default_factory=MpcConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+
+
+PACKAGE_ROOT = Path(__file__).resolve().parent.parent
+CALIBRATION_DIR = PACKAGE_ROOT / "calibration"
+SIM_CONFIG_PATH = CALIBRATION_DIR / "sim.toml"
+
+
+def _describe_range(meta: dict) -> str:
+    if meta.get("choices"):
+        return "one of " + ", ".join(repr(c) for c in meta["choices"])
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and hi is not None:
+        return f"[{lo}, {hi}]"
+    if lo is not None:
+        return f">= {lo}"
+    if hi is not None:
+        return f"<= {hi}"
+    return "any"
+
+
+def _check_scalar(where: str, key: str, value: Any, typ: type, meta: dict) -> Any:
+    rng = _describe_range(meta)
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: {key} = {value!r} is not a boolean; expected true or false")
+        return value
+    if typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: {key} = {value!r} is not a string; expected {rng}")
+        if meta.get("choices") and value not in meta["choices"]:
+            raise ConfigError(f"{where}: {key} = {value!r} is out of range; expected {rng}")
+        return value
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: {key} = {value!r} is not an integer; expected {rng}")
+    elif typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: {key} = {value!r} is not a number; expected {rng}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: {key} = {value!r} is not finite; expected {rng}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        raise ConfigError(f"{where}: {key} = {value!r} is out of range; expected {rng}")
+    return value
+
+
+def _build(cls: type, table: Any, where: str, prefix: str) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: [{prefix.rstrip('.')}] must be a table, got {table!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - set(fields))
+    if unknown:
+        key = prefix + unknown[0]
+        raise ConfigError(f"{where}: unknown key {key} = {table[unknown[0]]!r}; expected one of "
+                          + ", ".join(prefix + k for k in fields))
+    kwargs = {}
+    for name, value in table.items():
+        f, typ, key = fields[name], hints[name], prefix + name
+        if dataclasses.is_dataclass(typ):
+            kwargs[name] = _build(typ, value, where, key + ".")
+            continue
+        origin = typing.get_origin(typ)
+        if origin is tuple:
+            args = typing.get_args(typ)
+            elem = args[0]
+            length = f.metadata.get("length")
+            if not isinstance(value, list):
+                raise ConfigError(f"{where}: {key} = {value!r} is not a list; expected "
+                                  f"{length or 'any number of'} values in {_describe_range(f.metadata)}")
+            if length is not None and len(value) != length:
+                raise ConfigError(f"{where}: {key} = {value!r} has {len(value)} values; expected {length} "
+                                  f"in {_describe_range(f.metadata)}")
+            kwargs[name] = tuple(_check_scalar(where, f"{key}[{i}]", v, elem, f.metadata)
+                                 for i, v in enumerate(value))
+        elif origin in (typing.Union, types.UnionType):
+            raise ConfigError(f"{where}: {key}: unsupported field type {typ}")
+        else:
+            kwargs[name] = _check_scalar(where, key, value, typ, f.metadata)
+    return cls(**kwargs)
+
+
+def from_dict(cls: type, table: dict, where: str = "<dict>") -> Any:
+    """Build config dataclass `cls` from a plain dict, with the same checks as a file."""
+    return _build(cls, table, where, "")
+
+
+def load_config(path: str | Path, cls: type = DroneConfig) -> Any:
+    """Load a TOML calibration file into a frozen dataclass; raises ConfigError naming file and key."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror}") from exc
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    return _build(cls, table, str(path), "")
+
+
+def load_sim_config() -> DroneConfig:
+    """The shipped simulated drone (calibration/sim.toml)."""
+    return load_config(SIM_CONFIG_PATH)
+
+
+def describe(cls: type = DroneConfig, prefix: str = "") -> list[str]:
+    """One line per field: key, default, range and doc (for `mavrl config schema` and docs)."""
+    lines = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        typ = hints[f.name]
+        if dataclasses.is_dataclass(typ):
+            lines.extend(describe(typ, prefix + f.name + "."))
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        lines.append(f"{prefix}{f.name} = {default!r}  range {_describe_range(f.metadata)}  # {f.metadata.get('doc', '')}")
+    return lines
