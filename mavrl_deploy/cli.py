@@ -11,6 +11,10 @@ from mavrl_deploy import __version__
 # Each module adds its own subparser; listed in the order `mavrl --help` shows them.
 COMMAND_MODULES = (
     "mavrl_deploy.commands.config_cmd",
+    "mavrl_deploy.commands.train_cmd",
+    "mavrl_deploy.commands.export_cmd",
+    "mavrl_deploy.commands.sim_cmd",
+    "mavrl_deploy.commands.log_cmd",
 )
 
 

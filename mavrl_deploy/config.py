@@ -1,7 +1,7 @@
 """Typed, frozen configuration loaded from TOML, with range checks that name file, key and range.
 
 A calibration file (one per drone, see calibration/README.md) has one table per component:
-[airframe], [camera], [mavlink], [flight], [safety], [mpc], [policy], [logging], [sim]. Every
+[airframe], [camera], [mavlink], [flight], [safety], [estimator], [mpc], [policy], [logging], [sim]. Every
 field below carries its unit in its name and its allowed range in `spec(...)`; unknown keys are
 an error, so a typo never silently falls back to a default.
 """
@@ -92,6 +92,15 @@ class MavlinkConfig:
     target_component: int = spec(1, 0, 255, "autopilot component id")
     heartbeat_hz: float = spec(1.0, 0.5, 10.0, "our heartbeat rate")
     signing_key_file: str = spec("", doc="MAVLink 2 signing secret (32 bytes, mode 0600); empty = off")
+    heartbeat_timeout_s: float = spec(10.0, 0.5, 300.0, "wait this long for the autopilot's first heartbeat")
+    command_timeout_s: float = spec(1.0, 0.05, 10.0, "wait this long for COMMAND_ACK before resending")
+    command_retries: int = spec(3, 0, 10, "resends of an unacknowledged COMMAND_LONG")
+    ardupilot_mode: str = spec("GUIDED", doc="ArduPilot companion mode", choices=("GUIDED", "GUIDED_NOGPS"))
+    ardupilot_thrust: str = spec("climb_rate", doc="how ArduPilot reads SET_ATTITUDE_TARGET.thrust: climb_rate "
+                                 "(0.5 = hold, the default) or thrust (GUID_OPTIONS bit 3 set)",
+                                 choices=("climb_rate", "thrust"))
+    ardupilot_speed_up_m_s: float = spec(2.5, 0.1, 20.0, "ArduPilot WPNAV_SPEED_UP: climb rate at thrust 1 (climb_rate)")
+    ardupilot_speed_down_m_s: float = spec(1.5, 0.1, 20.0, "ArduPilot WPNAV_SPEED_DN: descent rate at thrust 0 (climb_rate)")
 
 
 @dataclass(frozen=True)
@@ -118,20 +127,55 @@ class SafetyConfig:
     geofence_min_alt_m: float = spec(0.3, 0.0, 10.0, "lowest altitude while avoiding")
     battery_low_v: float = spec(13.6, 0.0, 60.0, "land below this pack voltage")
     battery_low_pct: float = spec(20.0, 0.0, 100.0, "land below this remaining charge")
+    battery_low_hold_s: float = spec(2.0, 0.0, 30.0, "a low reading must last this long (voltage sags under load)")
+    preflight_timeout_s: float = spec(30.0, 1.0, 600.0, "abort if the preflight checks do not pass within this")
+    arm_timeout_s: float = spec(15.0, 1.0, 120.0, "abort if not armed in the companion mode within this")
+    takeoff_timeout_s: float = spec(30.0, 2.0, 300.0, "land if the mission altitude is not reached within this")
+    takeoff_tolerance_m: float = spec(0.3, 0.05, 5.0, "altitude error that ends the take-off")
+    brake_speed_m_s: float = spec(0.3, 0.05, 5.0, "horizontal speed below which braking has stopped the drone")
+    brake_recover_s: float = spec(1.0, 0.1, 30.0, "a cleared fault must stay cleared this long to resume avoiding")
+    brake_timeout_s: float = spec(10.0, 1.0, 300.0, "land if a braking fault lasts longer than this")
+    hover_s: float = spec(2.0, 0.0, 60.0, "hover at the goal this long before landing")
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """The Kalman filter over autopilot telemetry (estimator.py)."""
+
+    model: str = spec("cv", doc="motion model: constant velocity or constant acceleration", choices=("cv", "ca"))
+    accel_noise_m_s2: float = spec(3.0, 0.01, 100.0, "cv: white-acceleration process noise (std)")
+    jerk_noise_m_s3: float = spec(10.0, 0.01, 1000.0, "ca: white-jerk process noise (std)")
+    pos_noise_m: float = spec(0.05, 0.001, 10.0, "std of a telemetry position")
+    vel_noise_m_s: float = spec(0.1, 0.001, 10.0, "std of a telemetry velocity")
+    history_s: float = spec(2.0, 0.1, 30.0, "how far back state_at() can look (image latency)")
+    max_predict_s: float = spec(0.5, 0.01, 5.0, "longest extrapolation; further requests are clamped and flagged")
+    reset_jump_m: float = spec(1.0, 0.05, 100.0, "a position innovation this large that fails the gate resets the filter")
 
 
 @dataclass(frozen=True)
 class MpcConfig:
     """The acceleration -> rates/thrust MPC (mpc.py)."""
 
-    horizon_steps: int = spec(20, 5, 100, "shooting intervals")
+    horizon_steps: int = spec(10, 5, 100, "shooting intervals")
     horizon_s: float = spec(1.0, 0.1, 5.0, "prediction horizon")
     solve_deadline_ms: float = spec(5.0, 0.5, 50.0, "a slower solve uses the geometric fallback")
     weight_accel: float = spec(10.0, 0.0, 1e4, "acceleration tracking")
     weight_vel: float = spec(1.0, 0.0, 1e4, "tracking of the velocity the acceleration implies")
     weight_yaw_rate: float = spec(5.0, 0.0, 1e4, "yaw-rate tracking")
     weight_rate: float = spec(0.1, 0.0, 1e4, "body-rate effort")
-    weight_smooth: float = spec(0.5, 0.0, 1e4, "input change between steps")
+    weight_smooth: float = spec(0.1, 0.0, 1e4, "input slew: thrust rate and angular acceleration (command minus "
+                                "the lagged state)")
+    weight_tilt_slack: float = spec(1e4, 1.0, 1e8, "penalty (L1 and L2) on exceeding the tilt limit (soft constraint)")
+    min_thrust_norm: float = spec(0.1, 0.0, 0.5, "lowest thrust command, keeps attitude authority (PX4 MPC_THR_MIN 0.12)")
+    tilt_margin_deg: float = spec(3.0, 0.0, 20.0, "plan this far inside airframe.max_tilt_deg (inner-loop overshoot)")
+    reference_period_s: float = spec(0.1, 0.01, 1.0, "implied-velocity reference restarts from the measured "
+                                     "velocity at least this often (the policy step)")
+    codegen: bool = spec(True, doc="compile the real-time iteration to C once and cache it; else CasADi's interpreter")
+    fallback_attitude_gain_per_s: float = spec(6.5, 1.0, 30.0, "geometric fallback: tilt error -> body rate (PX4 MC_ROLL_P)")
+    rate_time_constant_s: float = spec(0.07, 0.0, 0.5, "first-order model of the autopilot's body-rate loop: the "
+                                       "63 % rise time of a rate step (the sim's: 70 ms; 0 = instantaneous)")
+    first_step_s: float = spec(0.02, 0.0, 1.0, "first shooting interval; later ones grow geometrically to fill "
+                               "horizon_s (0 = uniform horizon_s / horizon_steps)")
 
 
 @dataclass(frozen=True)
@@ -153,6 +197,9 @@ class LoggingConfig:
     flush_period_s: float = spec(1.0, 0.05, 60.0, "a killed process loses at most this much")
     depth_rate_hz: float = spec(10.0, 0.0, 30.0, "depth images logged per second")
     recon_rate_hz: float = spec(1.0, 0.0, 10.0, "decoder reconstructions logged per second; 0 = off")
+    chunk_size_kb: int = spec(1024, 16, 65536, "MCAP chunk size; a chunk is also closed every flush_period_s")
+    compression: str = spec("zstd", doc="MCAP chunk compression", choices=("zstd", "lz4", "none"))
+    queue_limit_mb: float = spec(64.0, 1.0, 4096.0, "messages waiting for the writer thread beyond this are dropped")
 
 
 @dataclass(frozen=True)
@@ -165,6 +212,7 @@ class SimConfig:
     battery_cells: int = spec(4, 1, 14, "LiPo cells in series")
     battery_capacity_mah: float = spec(1500.0, 100.0, 50000.0, "pack capacity")
     seed: int = spec(0, 0, 2**31 - 1, "noise seed")
+    gust_std_m_s2: float = spec(0.05, 0.0, 5.0, "random gust on the sim quadrotor: std of a 1 s Gauss-Markov acceleration")
 
 
 @dataclass(frozen=True)
@@ -177,6 +225,7 @@ class DroneConfig:
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     flight: FlightConfig = field(default_factory=FlightConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     mpc: MpcConfig = field(default_factory=MpcConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)

@@ -1,0 +1,106 @@
+"""`mavrl log info FILE` and `mavrl log export FILE ...`: inspect an MCAP flight log, even a truncated or damaged one."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("log", help="inspect or export an MCAP flight log (also truncated or damaged ones)",
+                       description="Read an MCAP flight log written by `mavrl fly` / `mavrl dry-run` record by "
+                                   "record, so a log cut by a crash or damaged on disk still gives what is intact.")
+    s = p.add_subparsers(dest="log_cmd", required=True, metavar="{info,export}")
+    i = s.add_parser("info", help="topics, message counts, duration, metadata and any damage")
+    i.add_argument("file", help="an .mcap flight log")
+    i.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    i.set_defaults(func=_info)
+    e = s.add_parser("export", help="write topics as JSON lines, or the depth frames as a .npz")
+    e.add_argument("file", help="an .mcap flight log")
+    e.add_argument("--topic", action="append", default=None,
+                   help="topic to export as JSON lines (repeatable; default: every non-image topic)")
+    e.add_argument("--out", default="-", help="JSON-lines output file (default: stdout)")
+    e.add_argument("--depth-npz", default=None, metavar="FILE",
+                   help="also write the sensor depth frames: depth_mm (N,H,W) uint16, stamp_s, seq, intrinsics")
+    e.set_defaults(func=_export)
+
+
+_IMAGE_TOPICS = ("/depth", "/depth/input", "/reconstruction")
+
+
+def _open(path: str):
+    from mavrl_deploy.flightlog import FlightLogError, FlightLogReader
+
+    try:
+        return FlightLogReader(path)
+    except FlightLogError as exc:
+        print(f"mavrl log: {exc}", file=sys.stderr)
+        return None
+
+
+def _info(args: argparse.Namespace) -> int:
+    reader = _open(args.file)
+    if reader is None:
+        return 1
+    with reader:
+        s = reader.summary()
+    if args.json:
+        def finite(x: float) -> float | None:
+            return x if x == x and abs(x) != float("inf") else None
+
+        print(json.dumps({"path": str(s.path), "size_bytes": s.size_bytes, "topics": s.topics, "start_s": finite(s.start_s),
+                          "end_s": finite(s.end_s), "duration_s": s.duration_s, "complete": s.complete,
+                          "metadata": s.metadata, "problems": [str(p) for p in s.problems]}))
+        return 0
+    print(f"{s.path}: {s.size_bytes} bytes, {sum(s.topics.values())} messages over {s.duration_s:.2f} s "
+          f"({'complete' if s.complete else 'INCOMPLETE'})")
+    for name, meta in s.metadata.items():
+        print(f"  metadata {name}: " + ", ".join(f"{k}={v}" for k, v in sorted(meta.items())))
+    for topic in sorted(s.topics):
+        print(f"  {topic:22s} {s.topics[topic]:8d}")
+    for problem in s.problems:
+        print(f"  problem: {problem}")
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    reader = _open(args.file)
+    if reader is None:
+        return 1
+    import numpy as np
+
+    with reader:
+        topics = args.topic
+        if topics is None:
+            topics = [t for t in reader.summary().topics if t not in _IMAGE_TOPICS]
+        out = sys.stdout if args.out == "-" else open(args.out, "w", encoding="utf-8")  # noqa: SIM115
+        n = 0
+        try:
+            for m in reader.messages(topics):
+                out.write(json.dumps({"topic": m.topic, "log_time_s": m.log_time_s, "publish_time_s": m.publish_time_s,
+                                      "payload": m.payload}) + "\n")
+                n += 1
+        finally:
+            if out is not sys.stdout:
+                out.close()
+        problems = list(reader.problems)
+        if args.depth_npz:
+            frames = list(reader.depth_frames())
+            problems += [p for p in reader.problems if p not in problems]
+            if frames:
+                shapes = {f.depth_mm.shape for f in frames}
+                if len(shapes) > 1:
+                    print(f"mavrl log: depth frames have several sizes {sorted(shapes)}; writing the first size only",
+                          file=sys.stderr)
+                first = frames[0].depth_mm.shape
+                frames = [f for f in frames if f.depth_mm.shape == first]
+                k = frames[0].intrinsics
+                np.savez_compressed(args.depth_npz, depth_mm=np.stack([f.depth_mm for f in frames]),
+                                    stamp_s=np.array([f.stamp_s for f in frames]), seq=np.array([f.seq for f in frames]),
+                                    intrinsics=np.array([k.width_px, k.height_px, k.fx_px, k.fy_px, k.cx_px, k.cy_px]))
+            print(f"mavrl log: {len(frames)} depth frame(s) -> {args.depth_npz}", file=sys.stderr)
+    print(f"mavrl log: {n} message(s) from {len(topics)} topic(s)", file=sys.stderr)
+    for problem in problems:
+        print(f"mavrl log: {args.file}: {problem}", file=sys.stderr)
+    return 0

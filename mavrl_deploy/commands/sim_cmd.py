@@ -1,0 +1,94 @@
+"""`mavrl sim`: run the PX4-like simulated autopilot and depth camera in real time, as their own process."""
+
+from __future__ import annotations
+
+import argparse
+
+DESCRIPTION = """\
+Run the simulated drone in real time: a PX4-like MAVLink 2 autopilot (quadrotor dynamics, arming,
+modes, OFFBOARD, failsafes) and a D435i-like depth camera stream over the world you give.
+
+Ports (the same as PX4 SITL, so one `mavrl fly` command line flies either):
+  MAVLink   listens on UDP 127.0.0.1:14580 and sends to 127.0.0.1:14540; the daemon connects with
+            udpin:127.0.0.1:14540. A ground station that sends a GCS heartbeat also gets STATUSTEXT.
+  camera    a Unix socket, unix:/tmp/mavrl-sim-camera.sock (or tcp:HOST:PORT): 64-byte header + z16
+            millimetres per frame, 30 Hz, stamped with the sim clock (format: sim_bridge/camera_stream.py).
+
+Stop with Ctrl-C (SIGINT) or SIGTERM.
+"""
+
+
+def _hostport(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected HOST:PORT, e.g. 127.0.0.1:14580")
+    return host, int(port)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="run the simulated PX4-like autopilot and depth camera in real time",
+                       description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--world", required=True, metavar="SEED_OR_FILE",
+                   help="an integer seed for a generated forest, or a world JSON file")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X", help="sim speed in x real time (default 1)")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="calibration file of the simulated drone (default calibration/sim.toml)")
+    p.add_argument("--listen", type=_hostport, default=("127.0.0.1", 14580), metavar="HOST:PORT",
+                   help="MAVLink UDP address the autopilot listens on (default 127.0.0.1:14580, as PX4)")
+    p.add_argument("--send-to", type=_hostport, default=("127.0.0.1", 14540), metavar="HOST:PORT",
+                   help="where telemetry goes before anyone talks to us (default 127.0.0.1:14540, as PX4); "
+                        "every address that sends to the autopilot gets telemetry too")
+    cam = p.add_mutually_exclusive_group()
+    cam.add_argument("--camera", default="unix:/tmp/mavrl-sim-camera.sock", metavar="ADDRESS",
+                     help="camera stream address: unix:PATH or tcp:HOST:PORT (default unix:/tmp/mavrl-sim-camera.sock)")
+    cam.add_argument("--no-camera", action="store_true", help="run the autopilot only")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds of wall time (default: run until Ctrl-C / SIGTERM)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import signal
+    import sys
+    import time
+
+    from mavrl_deploy.config import load_config, load_sim_config
+    from sim_bridge.server import SimServer, load_world_arg
+
+    if not args.speed > 0.0:
+        print(f"mavrl sim: --speed {args.speed}: expected > 0", file=sys.stderr)
+        return 2
+    cfg = load_config(args.config) if args.config else load_sim_config()
+    try:
+        world = load_world_arg(args.world)
+    except (ValueError, OSError) as exc:
+        print(f"mavrl sim: {exc}", file=sys.stderr)
+        return 2
+
+    def statustext(severity: int, text: str) -> None:
+        print(f"[sim {server.autopilot.time_s:8.2f} s] {text}", flush=True)
+
+    try:
+        server = SimServer(cfg, world, speed=args.speed, listen=args.listen, send_to=args.send_to,
+                           camera_address=None if args.no_camera else args.camera, on_statustext=statustext)
+    except OSError as exc:
+        print(f"mavrl sim: {exc}", file=sys.stderr)
+        return 1
+    previous = {s: signal.signal(s, lambda *_: server.request_stop()) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        for line in server.describe():
+            print(line, flush=True)
+        server.start()
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        while not server.wait(0.2):
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+    finally:
+        server.close()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    ap = server.autopilot
+    print(f"stopped at sim time {ap.time_s:.2f} s; camera frames rendered {server.frames_rendered}, dropped "
+          f"{server.frames_skipped} (render slower than the frame rate); autopilot ticks late {ap.overruns} "
+          f"(worst {ap.max_overrun_s * 1e3:.1f} ms)", flush=True)
+    return 0

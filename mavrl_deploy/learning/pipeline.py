@@ -1,0 +1,114 @@
+"""The chained training run: stages 1-5 in order, each skipped once DONE, each resumable; plus config and publish.
+
+A run directory (runs/NAME, ignored by git) holds train_config.json (the configuration it was started
+with; a resume reads it back), train.log, and one folder per stage. `publish` copies the stage-5
+fp32 weights (vae.pt, memory.pt, policy.pt, config.json) to models/default/torch/ for the export engineer,
+with the training curves, the LSTM's Table II and the latest evaluation table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+from mavrl_deploy.learning.runio import LOG, read_json, setup_logging, stage_done, write_json
+from mavrl_deploy.learning.train_config import PRESETS, TrainConfig, from_dict, to_dict
+
+STAGES = ("ppo_free", "collect", "vae", "memory", "ppo")
+STAGE_DIR_NAMES = {"ppo_free": "stage1_ppo_free", "collect": "stage2_collect", "vae": "stage3_vae",
+                   "memory": "stage4_memory", "ppo": "stage5_ppo"}
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_PUBLISH_DIR = REPO_ROOT / "models" / "default" / "torch"
+
+
+def load_or_init_config(run_dir: Path, preset: str, resume: bool, overrides: dict[str, dict[str, Any]] | None = None
+                        ) -> TrainConfig:
+    """The run's config: train_config.json when it exists (requires --resume), else the preset; overrides
+    ({"ppo": {"total_steps": N}, ...}) are applied and saved, so a resumed run can be extended."""
+    path = run_dir / "train_config.json"
+    if path.is_file():
+        if not resume:
+            raise FileExistsError(f"{path}: this run exists; pass --resume to continue it, or another --run-dir")
+        cfg = from_dict(read_json(path))
+    else:
+        if preset not in PRESETS:
+            raise ValueError(f"--preset {preset!r}: expected one of {sorted(PRESETS)}")
+        cfg = PRESETS[preset]()
+    for section, changes in (overrides or {}).items():
+        if changes:
+            cfg = dataclasses.replace(cfg, **{section: dataclasses.replace(getattr(cfg, section), **changes)})
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(path, to_dict(cfg))
+    return cfg
+
+
+def run_stage(stage: str, run_dir: Path, cfg: TrainConfig, resume: bool) -> dict[str, Any]:
+    """One stage by name (see STAGES)."""
+    if stage in ("ppo_free", "ppo"):
+        from mavrl_deploy.learning.ppo_stage import run_ppo_stage
+
+        return run_ppo_stage(run_dir, cfg, stage, resume=resume)
+    if stage == "collect":
+        from mavrl_deploy.learning.collect import run_collect
+
+        return run_collect(run_dir, cfg, resume=resume)
+    if stage == "vae":
+        from mavrl_deploy.learning.train_vae import run_train_vae
+
+        return run_train_vae(run_dir, cfg, resume=resume)
+    if stage == "memory":
+        from mavrl_deploy.learning.train_memory import run_train_memory
+
+        return run_train_memory(run_dir, cfg, resume=resume)
+    raise ValueError(f"unknown stage {stage!r}; expected one of {STAGES}")
+
+
+def run_all(run_dir: Path, cfg: TrainConfig, resume: bool, evaluate: bool = True) -> dict[str, Any]:
+    """Stages 1-5 in order (those already DONE are skipped), then an evaluation of the stage-5 checkpoint."""
+    setup_logging(run_dir)
+    out: dict[str, Any] = {}
+    for stage in STAGES:
+        sdir = run_dir / STAGE_DIR_NAMES[stage]
+        if stage_done(sdir):
+            LOG.info("all: %s already done, skipped", stage)
+            continue
+        t = time.monotonic()
+        LOG.info("all: stage %s starts", stage)
+        # Every stage resumes its own partial state inside a chained run (resume=True for the stage itself).
+        out[stage] = run_stage(stage, run_dir, cfg, resume=True)
+        LOG.info("all: stage %s finished in %.0f s: %s", stage, time.monotonic() - t, out[stage])
+    if evaluate:
+        from mavrl_deploy.learning.evaluate import evaluate_checkpoint
+
+        out["evaluate"] = evaluate_checkpoint(run_dir / "stage5_ppo" / "ckpt", cfg.evaluate, run_dir / "eval",
+                                              threads=cfg.torch_threads)
+    return out
+
+
+def publish(run_dir: Path, dest: Path = DEFAULT_PUBLISH_DIR) -> list[Path]:
+    """Copy the stage-5 checkpoint (fp32 weights + config.json) and its figures to dest; returns the files written."""
+    from mavrl_deploy.learning.checkpoint import CHECKPOINT_FILES, load_checkpoint, save_checkpoint
+
+    src = run_dir / "stage5_ppo" / "ckpt"
+    # Load (refuses a missing or inconsistent checkpoint before anything is overwritten) and save again, so the
+    # published config.json has this version's standard fields (the depth spec record among them).
+    vae, memory, actor, cfg = load_checkpoint(src)
+    for key in ("depth_preprocessing", "depth_preprocessing_note", "x_t", "act_max", "policy_period_s"):
+        cfg.pop(key, None)
+    cfg.setdefault("training", {})["published_from"] = str(src)
+    save_checkpoint(dest, vae, memory, actor, cfg)
+    written = [dest / name for name in CHECKPOINT_FILES]
+    extras = {run_dir / "stage5_ppo" / "curves.png": "curves_stage5_ppo.png",
+              run_dir / "stage1_ppo_free" / "curves.png": "curves_stage1_ppo_free.png",
+              run_dir / "stage3_vae" / "curves.png": "curves_stage3_vae.png",
+              run_dir / "stage4_memory" / "curves.png": "curves_stage4_memory.png",
+              run_dir / "stage4_memory" / "table2.md": "lstm_table2.md",
+              run_dir / "eval" / "eval.md": "eval.md", run_dir / "eval" / "eval.json": "eval.json"}
+    for s, name in extras.items():
+        if s.is_file():
+            shutil.copy2(s, dest.parent / name)
+            written.append(dest.parent / name)
+    return written

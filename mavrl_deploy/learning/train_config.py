@@ -1,0 +1,149 @@
+"""Typed, frozen training configuration (every stage's budget and hyper-parameters), with the tiny and default presets."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """One PPO stage (stage 1: obstacle-free maps; stage 5: the curriculum). The reference's PPO settings."""
+
+    total_steps: int = 8_000_000  # env steps of this stage (the reference trained ~8 M)
+    n_envs: int = 40  # drones simulated together (one batched render + encoder call per step)
+    n_steps: int = 100  # per env per iteration: n_envs x n_steps = 4,000 steps per iteration (reference)
+    batch_size: int = 500  # minibatch: 8 per epoch, 80 gradient steps per iteration
+    n_epochs: int = 10
+    learning_rate: float = 1e-4  # decays linearly to 0 at total_steps
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    vf_coef: float = 0.2
+    max_grad_norm: float = 0.5
+    ent_coef: float = 0.0
+    warmup_iters: int = 50  # stage 5: iterations at the warm-up radius before the dense curriculum
+    warmup_radius_m: tuple[float, float] = (10.0, 12.0)  # paper: warm-up at Poisson radius ~12 m
+    radius_m: tuple[float, float] = (3.0, 5.4)  # paper: then r = 3.0 + 2.4 u
+    checkpoint_every_s: float = 300.0  # wall-clock period of the resumable checkpoint
+    obstacle_free: bool = False  # stage 1
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Stage 2: depth sequences flown by the stage-1 policy (stochastic), on maps of every density."""
+
+    n_files: int = 8  # one file per chunk: n_envs sequences of seq_len steps
+    n_envs: int = 10
+    seq_len: int = 500  # the reference's 500-step sequences
+    radius_m: tuple[float, float] = (3.0, 12.0)
+    deterministic: bool = False
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    """Stage 3: the VAE (paper Eq. 1, beta 1, Adam), early stopping on a held-out split, horizontal flips."""
+
+    batch_size: int = 32
+    learning_rate: float = 1e-3
+    beta: float = 1.0
+    val_fraction: float = 0.1  # of the data files, held out
+    eval_every_batches: int = 250  # one validation + resumable checkpoint per this many batches
+    patience: int = 4  # validations without improvement before stopping
+    max_batches: int = 4000
+    max_minutes: float = 20.0
+    flip_prob: float = 0.5
+
+
+@dataclass(frozen=True)
+class MemoryConfig:
+    """Stage 4: the LSTM with the VAE frozen (paper Eq. 2), Table II errors on the held-out split."""
+
+    recon_terms: tuple[bool, bool, bool] = (True, True, False)  # past, current, future (the paper's best: I_t & I_t-T)
+    horizon_steps: int = 10  # T
+    state_dim: int = 7
+    batch_seqs: int = 8  # sequences per batch (each its full length, LSTM reset at episode starts)
+    targets_per_seq: int = 8  # time steps per sequence whose images enter the loss (unbiased subsample of Eq. 2)
+    learning_rate: float = 1e-3
+    val_fraction: float = 0.1
+    eval_every_batches: int = 100
+    patience: int = 4
+    max_batches: int = 1500
+    max_minutes: float = 10.0
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation over seeded maps the training never saw (map seeds from 10^6 up)."""
+
+    episodes_per_group: int = 100
+    maps_per_group: int = 10
+    n_envs: int = 20
+    groups: tuple[tuple[str, float, float], ...] = (("sparse", 10.0, 12.0), ("dense", 3.0, 5.4))
+    seed: int = 1_000_000
+    max_episode_s: float = 100.0  # the training timeout
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The whole pipeline."""
+
+    seed: int = 0
+    torch_threads: int = 1  # on this shared 2-core machine 1 thread beats 2 (oversubscription stalls the latter)
+    encoder_precision: str = "bf16"  # the frozen encoder in the training env: "fp32" or "bf16" (FrozenEncoder)
+    ppo_free: PPOConfig = field(default_factory=lambda: PPOConfig(total_steps=200_000, obstacle_free=True, warmup_iters=0))
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    evaluate: EvalConfig = field(default_factory=EvalConfig)
+
+
+def tiny_config(seed: int = 0) -> TrainConfig:
+    """A few hundred steps per stage: the CI end-to-end run."""
+    ppo_small = {"n_envs": 4, "n_steps": 25, "batch_size": 50, "n_epochs": 2, "checkpoint_every_s": 0.0}
+    return TrainConfig(
+        seed=seed,
+        ppo_free=PPOConfig(total_steps=200, obstacle_free=True, warmup_iters=0, **ppo_small),
+        collect=CollectConfig(n_files=2, n_envs=2, seq_len=30),
+        vae=VAEConfig(batch_size=8, eval_every_batches=2, max_batches=4, patience=2, max_minutes=5.0, val_fraction=0.5),
+        memory=MemoryConfig(batch_seqs=2, targets_per_seq=4, eval_every_batches=2, max_batches=4, max_minutes=5.0,
+                            val_fraction=0.5),
+        ppo=PPOConfig(total_steps=200, warmup_iters=1, **ppo_small),
+        evaluate=EvalConfig(episodes_per_group=2, maps_per_group=1, n_envs=2, max_episode_s=3.0),
+    )
+
+
+PRESETS = {"default": TrainConfig, "tiny": tiny_config}
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
+
+
+def _from(cls: type, data: dict[str, Any]) -> Any:
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(names)
+    if unknown:
+        raise ValueError(f"training config: unknown keys {sorted(unknown)} for {cls.__name__}; expected {sorted(names)}")
+    kwargs: dict[str, Any] = {}
+    for k, v in data.items():
+        sub = {"ppo_free": PPOConfig, "ppo": PPOConfig, "collect": CollectConfig, "vae": VAEConfig,
+               "memory": MemoryConfig, "evaluate": EvalConfig}.get(k) if cls is TrainConfig else None
+        if sub is not None:
+            kwargs[k] = _from(sub, v)
+        elif isinstance(v, list):
+            kwargs[k] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        else:
+            kwargs[k] = v
+    return cls(**kwargs)
+
+
+def from_dict(data: dict[str, Any]) -> TrainConfig:
+    """Inverse of to_dict (the run directory's train_config.json)."""
+    return _from(TrainConfig, data)
+
+
+def replace(cfg: Any, **changes: Any) -> Any:
+    return dataclasses.replace(cfg, **changes)
