@@ -15,6 +15,10 @@ COMMAND_MODULES = (
     "mavrl_deploy.commands.export_cmd",
     "mavrl_deploy.commands.sim_cmd",
     "mavrl_deploy.commands.log_cmd",
+    "mavrl_deploy.commands.fly_cmd",
+    "mavrl_deploy.commands.dryrun_cmd",
+    "mavrl_deploy.commands.calibrate_cmd",
+    "mavrl_deploy.commands.service_cmd",
 )
 
 

@@ -1,7 +1,7 @@
 """Typed, frozen configuration loaded from TOML, with range checks that name file, key and range.
 
 A calibration file (one per drone, see calibration/README.md) has one table per component:
-[airframe], [camera], [mavlink], [flight], [safety], [estimator], [mpc], [policy], [logging], [sim]. Every
+[airframe], [camera], [realsense], [mavlink], [flight], [safety], [estimator], [mpc], [policy], [logging], [sim]. Every
 field below carries its unit in its name and its allowed range in `spec(...)`; unknown keys are
 an error, so a typo never silently falls back to a default.
 """
@@ -77,6 +77,38 @@ class CameraConfig:
     rpy_body_deg: tuple[float, float, float] = spec((0.0, 0.0, 0.0), -180.0, 180.0,
                                                     "camera (x forward) roll, pitch, yaw in body FLU; "
                                                     "+pitch tilts the view down", length=3)
+
+
+@dataclass(frozen=True)
+class RealsenseConfig:
+    """The RealSense driver (sensors/realsense.py): reconnects, clock mapping and the post-processing chain.
+
+    The chain runs in librealsense's recommended order (decimation -> depth-to-disparity -> spatial ->
+    temporal -> disparity-to-depth -> hole filling). Every filter is off by default: the network was
+    trained on raw stereo depth with holes (sim_bridge/camera.py models the raw D435i, depth.py reads
+    holes as far), and decimation, smoothing or hole filling would change that picture.
+    """
+
+    frame_timeout_s: float = spec(1.0, 0.1, 30.0, "no frame for this long = camera lost (USB drop): close and re-find it")
+    reconnect_period_s: float = spec(0.5, 0.05, 30.0, "how often to look for the lost camera again")
+    latency_s: float = spec(0.0, 0.0, 0.5, "exposure-to-arrival latency of the fastest frame; subtracted from stamps")
+    clock_window_s: float = spec(5.0, 0.5, 120.0, "hardware->flight clock offset = min(arrival - hardware) over this window")
+    emitter_enabled: bool = spec(True, doc="IR projector on (texture for stereo); skipped where the sensor lacks it")
+    decimation: bool = spec(False, doc="decimation filter (shrinks the image: 848x480 / 2 is under the network's 256 rows)")
+    decimation_magnitude: int = spec(2, 2, 8, "decimation factor")
+    disparity_domain: bool = spec(True, doc="run spatial/temporal in disparity (librealsense recommends it); "
+                                  "only used when one of them is on")
+    spatial: bool = spec(False, doc="edge-preserving spatial smoothing")
+    spatial_magnitude: int = spec(2, 1, 5, "spatial filter iterations")
+    spatial_smooth_alpha: float = spec(0.5, 0.25, 1.0, "spatial filter alpha (1 = no smoothing)")
+    spatial_smooth_delta: float = spec(20.0, 1.0, 50.0, "spatial filter step-size boundary (disparity units)")
+    spatial_holes_fill: int = spec(0, 0, 5, "spatial filter hole filling: 0 off .. 5 unlimited")
+    temporal: bool = spec(False, doc="temporal smoothing over frames (lags moving edges)")
+    temporal_smooth_alpha: float = spec(0.4, 0.0, 1.0, "temporal filter alpha (1 = no smoothing)")
+    temporal_smooth_delta: float = spec(20.0, 1.0, 100.0, "temporal filter step-size boundary")
+    temporal_persistence: int = spec(3, 0, 8, "temporal filter persistency index (0 = off, 8 = always valid)")
+    hole_filling: bool = spec(False, doc="fill no-data pixels from neighbours (depth.py reads holes as far otherwise)")
+    hole_filling_mode: int = spec(1, 0, 2, "0 fill from left, 1 farthest from around, 2 nearest from around")
 
 
 @dataclass(frozen=True)
@@ -222,6 +254,7 @@ class DroneConfig:
     name: str = spec("drone", doc="a name for logs")
     airframe: AirframeConfig = field(default_factory=AirframeConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
+    realsense: RealsenseConfig = field(default_factory=RealsenseConfig)
     mavlink: MavlinkConfig = field(default_factory=MavlinkConfig)
     flight: FlightConfig = field(default_factory=FlightConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -232,7 +265,17 @@ class DroneConfig:
     sim: SimConfig = field(default_factory=SimConfig)
 
 
-PACKAGE_ROOT = Path(__file__).resolve().parent.parent
+def _data_root() -> Path:
+    """Where calibration/ and models/ live: beside the packages in a clone or an editable install;
+    under <prefix>/share/mavrl after a plain `pip install .` (pyproject's data-files)."""
+    source = Path(__file__).resolve().parent.parent
+    if (source / "calibration").is_dir():
+        return source
+    installed = Path(sys.prefix) / "share" / "mavrl"
+    return installed if installed.is_dir() else source
+
+
+PACKAGE_ROOT = _data_root()
 CALIBRATION_DIR = PACKAGE_ROOT / "calibration"
 SIM_CONFIG_PATH = CALIBRATION_DIR / "sim.toml"
 

@@ -338,8 +338,9 @@ def verify_model_dir(model_dir: str | Path, check_hashes: bool = True) -> Manife
     folder that stay inside it are allowed; the folder path itself may be a symlink.
     """
     root = Path(model_dir).resolve()
-    m = read_manifest(root)
     where = str(root / MANIFEST_FILE)
+    _safe_member(root, MANIFEST_FILE, where)     # the manifest decides how depth feeds the net: never read from elsewhere
+    m = read_manifest(root)
     _check_not_writable_by_others(root, root.stat(), "model folder")
     _check_not_writable_by_others(root / MANIFEST_FILE, (root / MANIFEST_FILE).stat(), "manifest")
     checked_dirs = {root}

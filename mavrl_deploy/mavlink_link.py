@@ -42,6 +42,7 @@ from pymavlink import mavutil  # noqa: E402
 from mavrl_deploy import frames  # noqa: E402
 from mavrl_deploy.clock import Clock  # noqa: E402
 from mavrl_deploy.config import MavlinkConfig  # noqa: E402
+from mavrl_deploy.mavlink_signing import install_strict_check  # noqa: E402
 from mavrl_deploy.records import RateThrustCommand  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # mavutil was imported before us without MAVLINK20
@@ -753,6 +754,8 @@ class MavlinkLink:
         """Sign everything we send and reject unsigned or wrongly signed incoming messages."""
         key = load_signing_key(key_file)
         self._conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=None)
+        # pymavlink's own check trusts the timestamp before the HMAC: one forged packet would lock us out.
+        install_strict_check(self._conn.mav)
         self.signing = True
 
     def close(self) -> None:

@@ -20,7 +20,13 @@ Link and identity
 - STATUSTEXT goes only to links that have sent a ground-station heartbeat (MAV_TYPE_GCS), split in
   50-character chunks with PX4's id / chunk_seq numbering.
 - every COMMAND_LONG / COMMAND_INT / SET_MODE addressed to system 1 (or 0) is answered by COMMAND_ACK to
-  the sender's system and component, whatever its system id; unparseable bytes are skipped.
+  the sender's system and component, whatever its system id; unparseable bytes are skipped and counted
+  (`bad_data`).
+- MAVLink 2 signing (optional, `signing_key` = the 32-byte secret): everything sent is signed; an incoming
+  message that is unsigned, wrongly signed or replayed (timestamp not newer than its stream's last) is
+  dropped and counted (`signature_rejected`), and a sender gets telemetry only after one message of it
+  passed. The signature is checked before the stream's timestamp advances, so a forged packet cannot
+  push a genuine stream's timestamp ahead and lock it out (pymavlink's own check updates it first).
 
 Modes and arming (PX4 main/sub): POSCTL (3,0) and AUTO.LOITER (4,3) hold position (after braking);
 AUTO.TAKEOFF (4,2) climbs to MIS_TAKEOFF_ALT (or param7 AMSL) at MPC_TKO_SPEED and then holds;
@@ -66,6 +72,7 @@ import math
 import socket
 import struct
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -86,6 +93,7 @@ from mavrl_deploy.frames import (
     yaw_from_quat_enu_flu,
     yaw_ned_to_enu,
 )
+from mavrl_deploy.mavlink_signing import check_signature_strict
 from sim_bridge.quadrotor import GRAVITY_M_S2, CrashReport, Quadrotor, newton_to_thrust_norm
 
 DEFAULT_LISTEN = ("127.0.0.1", 14580)
@@ -134,6 +142,9 @@ HOLD_LATCH_SPEED_M_S = 0.3
 BATTERY_AMPS_PER_NEWTON = 1.2
 BATTERY_IDLE_AMPS = 0.4
 CELL_FULL_V, CELL_EMPTY_V, CELL_RESISTANCE_OHM = 4.2, 3.5, 0.006
+# MAVLink 2 signing: 32-byte secret; timestamps count 10 us since 2015-01-01 (mavlink.io message signing).
+SIGNING_KEY_BYTES = 32
+SIGNING_EPOCH_UNIX_S = 1420070400
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -277,12 +288,34 @@ for _i, _var in zip((0, 6, 11, 15, 18, 20), (0.01, 0.01, 0.01, 1e-4, 1e-4, 1e-3)
     _ODOMETRY_VEL_COV[_i] = _var
 
 
+class _SigningMAVLink(mavlink.MAVLink):
+    """pymavlink's parser with the signature checked before the replay timestamp is recorded."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:  # noqa: N803
+        return check_signature_strict(self.signing, msgbuf, srcSystem, srcComponent)
+
+
+def _make_signing(key: bytes):
+    """One signing state for our sender and every peer's parser (MAVLink: the timestamp we send is the
+    newest we have seen or made)."""
+    if not isinstance(key, (bytes, bytearray)) or len(key) != SIGNING_KEY_BYTES:
+        size = len(key) if isinstance(key, (bytes, bytearray)) else type(key).__name__
+        raise ValueError(f"sim autopilot: the MAVLink signing key must be {SIGNING_KEY_BYTES} bytes (got {size})")
+    signing = mavlink.MAVLinkSigning()
+    signing.secret_key = bytes(key)
+    signing.sign_outgoing = True
+    signing.allow_unsigned_callback = None
+    signing.timestamp = int((max(time.time(), SIGNING_EPOCH_UNIX_S) - SIGNING_EPOCH_UNIX_S) * 100_000)
+    return signing
+
+
 @dataclass
 class _Peer:
     addr: tuple[str, int]
     parser: mavlink.MAVLink
     is_gcs: bool = False
     last_heard_s: float = -1.0
+    authenticated: bool = False     # signing on: at least one message from it passed the signature check
 
 
 @dataclass
@@ -323,7 +356,8 @@ class SimAutopilot:
                  listen: tuple[str, int] = DEFAULT_LISTEN, send_to: tuple[str, int] | None = DEFAULT_SEND_TO,
                  start_enu_m=None, start_yaw_enu_rad: float = 0.0, seed: int | None = None,
                  on_crash: Callable[[CrashReport], None] | None = None,
-                 on_statustext: Callable[[int, str], None] | None = None) -> None:
+                 on_statustext: Callable[[int, str], None] | None = None,
+                 signing_key: bytes | None = None) -> None:
         self.config = config
         self.world = world
         self.clock: Clock = clock if clock is not None else MonotonicClock()
@@ -338,6 +372,11 @@ class SimAutopilot:
         self.params: dict[str, float] = {k: float(v.default) for k, v in self._specs.items()}
         self._rng = np.random.default_rng(sim.seed if seed is None else seed)
         self._mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+        self._signing = _make_signing(signing_key) if signing_key is not None else None
+        if self._signing is not None:
+            self._mav.signing = self._signing
+        self.bad_data = 0               # datagrams or frames that did not parse (garbage, CRC, length)
+        self.signature_rejected = 0     # unsigned, wrongly signed or replayed messages while signing is on
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.bind(listen)
@@ -359,6 +398,14 @@ class SimAutopilot:
         if start_enu_m is None:
             start_enu_m = getattr(world, "start_enu_m", (0.0, 0.0, 0.0)) if world is not None else (0.0, 0.0, 0.0)
         self.reset(start_enu_m, start_yaw_enu_rad)
+
+    @property
+    def signing(self) -> bool:
+        """MAVLink 2 signing is on (the key itself is never exposed)."""
+        return self._signing is not None
+
+    def __repr__(self) -> str:
+        return f"SimAutopilot(listen={self.listen_addr}, send_to={self.send_to}, signing={self.signing})"
 
     # --- lifecycle ------------------------------------------------------------------------------
 
@@ -494,9 +541,13 @@ class SimAutopilot:
             if len(self._peers) >= 32:  # forget the stalest talker rather than grow without bound
                 stale = min((p for p in self._peers.values() if p.addr != self.send_to), key=lambda p: p.last_heard_s)
                 del self._peers[stale.addr]
-            parser = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+            if self._signing is not None:
+                parser = _SigningMAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
+                parser.signing = self._signing
+            else:
+                parser = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
             parser.robust_parsing = True
-            peer = _Peer(addr, parser)
+            peer = _Peer(addr, parser, authenticated=self._signing is None or addr == self.send_to)
             self._peers[addr] = peer
         return peer
 
@@ -513,10 +564,21 @@ class SimAutopilot:
             try:
                 msgs = peer.parser.parse_buffer(data) or []
             except Exception:  # noqa: BLE001 - pymavlink raises plain Exception on garbage; PX4 ignores it
+                self.bad_data += 1
                 continue
             for msg in msgs:
                 if isinstance(msg, mavlink.MAVLink_bad_data):
+                    if "signature" in str(getattr(msg, "reason", "")).lower():
+                        self.signature_rejected += 1
+                    else:
+                        self.bad_data += 1
                     continue
+                if isinstance(msg, mavlink.MAVLink_unknown):
+                    # An id this dialect lacks: pymavlink returns it before any CRC or signature check.
+                    self.bad_data += 1
+                    continue
+                if self._signing is not None:
+                    peer.authenticated = True
                 self._handle(msg, peer)
 
     def _send(self, msg, gcs_only: bool = False, peer: _Peer | None = None) -> None:
@@ -524,7 +586,7 @@ class SimAutopilot:
         self._mav.seq = (self._mav.seq + 1) % 256
         targets = [peer] if peer is not None else list(self._peers.values())
         for p in targets:
-            if gcs_only and not p.is_gcs:
+            if (gcs_only and not p.is_gcs) or not p.authenticated:
                 continue
             try:
                 self._sock.sendto(buf, p.addr)

@@ -46,13 +46,13 @@ class SimServer:
     def __init__(self, config: DroneConfig, world, *, speed: float = 1.0,
                  listen: tuple[str, int] = DEFAULT_LISTEN, send_to: tuple[str, int] | None = DEFAULT_SEND_TO,
                  camera_address: str | None = DEFAULT_CAMERA_ADDRESS, clock: Clock | None = None,
-                 on_statustext=None, on_crash=None) -> None:
+                 on_statustext=None, on_crash=None, signing_key: bytes | None = None) -> None:
         if not (speed > 0.0 and math.isfinite(speed)):
             raise ValueError(f"SimServer: speed = {speed}; expected > 0")
         self.speed = float(speed)
         self.world = world
         self.autopilot = SimAutopilot(config, world, clock=clock or MonotonicClock(), listen=listen, send_to=send_to,
-                                      on_statustext=on_statustext, on_crash=on_crash)
+                                      on_statustext=on_statustext, on_crash=on_crash, signing_key=signing_key)
         self.camera_fps_hz = float(config.camera.fps_hz)
         self.camera_size = (config.camera.width_px, config.camera.height_px)
         self.camera_address: str | None = None
@@ -94,7 +94,8 @@ class SimServer:
         ap = self.autopilot
         lines = [f"MAVLink: listening on udp {ap.listen_addr[0]}:{ap.listen_addr[1]}"
                  + (f", sending to {ap.send_to[0]}:{ap.send_to[1]}" if ap.send_to else "")
-                 + (f"  (connect with --mavlink udpin:{ap.send_to[0]}:{ap.send_to[1]})" if ap.send_to else "")]
+                 + (f"  (connect with --mavlink udpin:{ap.send_to[0]}:{ap.send_to[1]})" if ap.send_to else "")
+                 + ("; MAVLink 2 signing on (unsigned or wrongly signed input is dropped)" if ap.signing else "")]
         if self.camera_address is not None:
             w, h = self.camera_size
             lines.append(f"camera:  {self.camera_address}  ({w}x{h} z16 mm at {self.camera_fps_hz:g} Hz, "

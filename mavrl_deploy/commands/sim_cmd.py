@@ -14,6 +14,9 @@ Ports (the same as PX4 SITL, so one `mavrl fly` command line flies either):
   camera    a Unix socket, unix:/tmp/mavrl-sim-camera.sock (or tcp:HOST:PORT): 64-byte header + z16
             millimetres per frame, 30 Hz, stamped with the sim clock (format: sim_bridge/camera_stream.py).
 
+Signing: --signing-key FILE (32 raw bytes or 64 hex digits, mode 0600, the same file as the daemon's
+[mavlink] signing_key_file) signs everything sent and drops unsigned or wrongly signed input.
+
 Stop with Ctrl-C (SIGINT) or SIGTERM.
 """
 
@@ -42,6 +45,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     cam.add_argument("--camera", default="unix:/tmp/mavrl-sim-camera.sock", metavar="ADDRESS",
                      help="camera stream address: unix:PATH or tcp:HOST:PORT (default unix:/tmp/mavrl-sim-camera.sock)")
     cam.add_argument("--no-camera", action="store_true", help="run the autopilot only")
+    p.add_argument("--signing-key", default=None, metavar="FILE",
+                   help="MAVLink 2 signing secret (32 bytes or 64 hex digits, mode 0600); default: no signing")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S seconds of wall time (default: run until Ctrl-C / SIGTERM)")
     p.set_defaults(func=_run)
@@ -58,6 +63,15 @@ def _run(args: argparse.Namespace) -> int:
     if not args.speed > 0.0:
         print(f"mavrl sim: --speed {args.speed}: expected > 0", file=sys.stderr)
         return 2
+    signing_key = None
+    if args.signing_key:
+        from mavrl_deploy.mavlink_link import SigningKeyError, load_signing_key
+
+        try:
+            signing_key = load_signing_key(args.signing_key)
+        except SigningKeyError as exc:
+            print(f"mavrl sim: --signing-key: {exc}", file=sys.stderr)
+            return 2
     cfg = load_config(args.config) if args.config else load_sim_config()
     try:
         world = load_world_arg(args.world)
@@ -70,7 +84,8 @@ def _run(args: argparse.Namespace) -> int:
 
     try:
         server = SimServer(cfg, world, speed=args.speed, listen=args.listen, send_to=args.send_to,
-                           camera_address=None if args.no_camera else args.camera, on_statustext=statustext)
+                           camera_address=None if args.no_camera else args.camera, on_statustext=statustext,
+                           signing_key=signing_key)
     except OSError as exc:
         print(f"mavrl sim: {exc}", file=sys.stderr)
         return 1

@@ -47,6 +47,7 @@ def _common(c: argparse.ArgumentParser) -> None:
     c.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR (required when it exists)")
     c.add_argument("--free-steps", type=int, help="stage-1 total env steps (overrides the preset / saved config)")
     c.add_argument("--ppo-steps", type=int, help="stage-5 total env steps (e.g. 8000000 to extend a run)")
+    c.add_argument("--warmup-iters", type=int, help="stage-5 iterations at the warm-up radius before the dense curriculum")
     c.add_argument("--collect-files", type=int, help="stage-2 number of files")
     c.add_argument("--collect-envs", type=int, help="stage-2 drones per file")
     c.add_argument("--vae-minutes", type=float, help="stage-3 wall-clock budget")
@@ -61,6 +62,8 @@ def _overrides(args: argparse.Namespace) -> tuple[dict, dict]:
         ov["ppo_free"]["total_steps"] = args.free_steps
     if args.ppo_steps is not None:
         ov["ppo"]["total_steps"] = args.ppo_steps
+    if args.warmup_iters is not None:
+        ov["ppo"]["warmup_iters"] = args.warmup_iters
     if args.collect_files is not None:
         ov["collect"]["n_files"] = args.collect_files
     if args.collect_envs is not None:

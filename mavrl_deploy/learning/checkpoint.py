@@ -62,6 +62,7 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     os.close(fd)
     torch.save(obj, tmp)
+    os.chmod(tmp, 0o644)  # mkstemp makes 0600; checkpoints are shared files
     os.replace(tmp, path)
 
 

@@ -54,6 +54,7 @@ class VAEConfig:
     max_batches: int = 4000
     max_minutes: float = 20.0
     flip_prob: float = 0.5
+    autocast_bf16: bool = True  # forward + backward convolutions in bf16 (AMX CPUs: ~1.8x), weights and loss fp32
 
 
 @dataclass(frozen=True)

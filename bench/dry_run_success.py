@@ -1,0 +1,143 @@
+"""Deployment success: `mavrl dry-run` (two processes, UDP, real time) on seeded medium-clutter maps vs the kinematic env.
+
+For each of --maps seeded maps (Poisson radius spread evenly over 4-5 m, sim_bridge.world.generate_world, seeds
+from --seed-base) it flies the model through `mavrl_deploy.dryrun.dry_run` (the sim as its own process, the
+daemon's loop over MAVLink/UDP and the camera socket, D435i camera, MPC, latency: the deployment path) from
+the map's start to its goal, and flies the same model's torch weights (MODEL/torch, what export copied) on the
+same maps in the kinematic training environment through the training engineer's evaluation code
+(mavrl_deploy.learning.evaluate._fly_map; that env draws its own start/goal pairs on the map, --kin-episodes
+per map). The kinematic figure is the baseline measured in the same process: the issue's target is
+dry_run_success >= 16/20 and no more than 2 below it.
+
+Figures (one name=value line each, also in bench/results/dry_run_success.json):
+  dry_run_success=K/N, dry_run_mean_speed_m_s= (path / time over the arrived runs), kinematic_success=K/N
+  (success rate x N), success_gap= (kinematic - dry-run, in maps), dry_run_vs_kinematic_ratio=,
+  tick_ms_p50= / tick_ms_p99= (policy tick + MPC + send, every tick of the avoid phases, read back from the
+  MCAP logs), mpc_fallbacks=, overruns=.
+
+A dry run is real time (take-off, ~30 m at the policy's speed, landing): about 45 s a map, so the default
+20 maps take ~15 minutes; `--maps 2` is the short form.
+
+    python bench/dry_run_success.py [--maps 20] [--model models/default] [--out runs/bench-dry-run]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO_ROOT))
+
+RESULTS = REPO_ROOT / "bench" / "results" / "dry_run_success.json"
+
+
+def avoid_tick_ms(log_path: Path) -> list[float]:
+    """tick_ms of every /loop_timing message between takeoff_done and the end of the avoid phase."""
+    from mavrl_deploy.flightlog import FlightLogReader
+
+    with FlightLogReader(log_path) as reader:
+        events = list(reader.events())
+        t0 = next((e["t_s"] for e in events if e["code"] == "takeoff_done"), None)
+        if t0 is None:
+            return []
+        t1 = next((e["t_s"] for e in events if e["from_phase"] == "avoid" and e["t_s"] >= t0), math.inf)
+        return [m.payload["tick_ms"] for m in reader.messages(["/loop_timing"]) if t0 < m.payload["t_s"] < t1]
+
+
+def kinematic_success(checkpoint: Path, worlds: list, episodes: int) -> float:
+    """Success rate of the torch weights in the kinematic env (learning.evaluate) over the same maps."""
+    import torch
+
+    from mavrl_deploy.learning.checkpoint import load_checkpoint
+    from mavrl_deploy.learning.evaluate import _fly_map
+    from sim_bridge.env import EnvConfig, make_map_info
+
+    torch.set_num_threads(1)
+    vae, memory, actor, _ = load_checkpoint(checkpoint)
+    env_cfg = EnvConfig()
+    outcomes = []
+    for world in worlds:
+        m = make_map_info(world, env_cfg, world.seed)
+        outcomes += [e["outcome"] == "arrived" for e in _fly_map(vae, memory, actor, m, episodes, world.seed, env_cfg)]
+    return float(np.mean(outcomes)) if outcomes else math.nan
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--maps", type=int, default=20, help="seeded maps (default 20)")
+    ap.add_argument("--model", default="models/default", help="exported model folder (default models/default)")
+    ap.add_argument("--checkpoint", default=None, help="torch checkpoint for the kinematic figure (default MODEL/torch)")
+    ap.add_argument("--radius", nargs=2, type=float, default=(4.0, 5.0), metavar=("LO", "HI"),
+                    help="Poisson radius range in m (default 4 5: medium clutter)")
+    ap.add_argument("--seed-base", type=int, default=7000, help="map seeds are seed-base + i")
+    ap.add_argument("--kin-episodes", type=int, default=5, help="kinematic-env episodes per map")
+    ap.add_argument("--out", default="runs/bench-dry-run", help="per-map dry-run folders (logs, plots)")
+    args = ap.parse_args(argv)
+    if args.maps < 1:
+        print("dry_run_success: --maps must be >= 1", file=sys.stderr)
+        return 2
+
+    from mavrl_deploy.config import load_sim_config
+    from mavrl_deploy.dryrun import DryRunError, dry_run, load_policy_and_mpc, resolve_model
+    from sim_bridge.world import generate_world
+
+    try:
+        model_dir = resolve_model(args.model)
+    except DryRunError as exc:
+        print(f"dry_run_success: {exc}", file=sys.stderr)
+        return 2
+    checkpoint = Path(args.checkpoint) if args.checkpoint else model_dir / "torch"
+    cfg = load_sim_config()
+    policy, mpc = load_policy_and_mpc(cfg, model_dir)
+    lo, hi = args.radius
+    worlds = [generate_world(args.seed_base + i, poisson_radius_m=lo + (hi - lo) * (i + 0.5) / args.maps)
+              for i in range(args.maps)]
+    out = Path(args.out)
+    t_start = time.monotonic()
+    runs, ticks = [], []
+    for i, world in enumerate(worlds):
+        res = dry_run(cfg, world, out / f"map{i:02d}-seed{world.seed}", policy=policy, mpc=mpc, print_fn=lambda _l: None)
+        s = res.summary
+        runs.append({"seed": world.seed, "radius_m": world.poisson_radius_m, **s.as_dict()})
+        ticks += avoid_tick_ms(res.log_path)
+        left = (time.monotonic() - t_start) / (i + 1) * (args.maps - i - 1)
+        print(f"[{i + 1}/{args.maps}] seed {world.seed} r {world.poisson_radius_m:.2f} m: {s.outcome}, "
+              f"{s.mean_speed_m_s:.2f} m/s, closest obstacle {s.min_clearance_m:.2f} m (about {left / 60:.0f} min left)",
+              flush=True)
+    arrived = [r for r in runs if r["outcome"] == "arrived"]
+    k = len(arrived)
+    n = args.maps
+    if checkpoint.is_dir():
+        kin = kinematic_success(checkpoint, worlds, args.kin_episodes)
+    else:
+        print(f"dry_run_success: no torch checkpoint at {checkpoint}: kinematic figure skipped", file=sys.stderr)
+        kin = math.nan
+    figures = {
+        "dry_run_success": f"{k}/{n}",
+        "dry_run_mean_speed_m_s": float(np.mean([r["mean_speed_m_s"] for r in arrived])) if arrived else math.nan,
+        "kinematic_success": f"{kin * n:.1f}/{n}" if math.isfinite(kin) else "nan",
+        "success_gap": kin * n - k if math.isfinite(kin) else math.nan,
+        "dry_run_vs_kinematic_ratio": k / (kin * n) if math.isfinite(kin) and kin > 0 else math.nan,
+        "tick_ms_p50": float(np.percentile(ticks, 50)) if ticks else math.nan,
+        "tick_ms_p99": float(np.percentile(ticks, 99)) if ticks else math.nan,
+        "mpc_fallbacks": int(sum(r["mpc_fallbacks"] for r in runs)),
+        "overruns": int(sum(r["overruns"] for r in runs)),
+    }
+    for name, value in figures.items():
+        print(f"{name}={value:.3f}" if isinstance(value, float) else f"{name}={value}")
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps({"figures": figures, "model": str(model_dir), "maps": n, "radius_m": [lo, hi],
+                                   "seed_base": args.seed_base, "kin_episodes_per_map": args.kin_episodes,
+                                   "wall_s": time.monotonic() - t_start, "runs": runs}, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

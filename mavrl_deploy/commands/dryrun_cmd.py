@@ -1,0 +1,61 @@
+"""`mavrl dry-run`: the flight daemon against the simulated drone in its own process, over UDP, with a summary and a plot."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+DESCRIPTION = """\
+Start the simulated drone (`mavrl sim`) as its own process, fly the flight daemon's loop against it over
+MAVLink/UDP and the camera socket (exactly as `mavrl fly` flies hardware), from take-off to the goal to
+landing. Prints the outcome, mission time, path length, mean and max speed, loop timing p50/p99 and MPC
+fallbacks, and writes OUT/flight.mcap (open it in Foxglove or with `mavrl log info`), OUT/trajectory.png
+(the path over the obstacle map coloured by speed, as the paper's Fig. 4b), OUT/summary.json, OUT/sim.log.
+Exit status 0 = arrived and landed, 1 = anything else.
+"""
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("dry-run", help="fly the daemon against the simulated drone (two processes, UDP): summary, log, plot",
+                       description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--world", default="0", metavar="SEED_OR_FILE",
+                   help="an integer seed for a generated forest or a world JSON file (default 0)")
+    p.add_argument("--goal", nargs=3, type=float, default=None, metavar=("E", "N", "U"),
+                   help="goal ENU metres (default: the world's goal)")
+    p.add_argument("--model", default="models/default", metavar="DIR", help="model folder (default models/default)")
+    p.add_argument("--out", default=None, metavar="DIR", help="output folder (default logs/dry-run-DATE-TIME)")
+    p.add_argument("--config", default=None, metavar="FILE",
+                   help="calibration file of the simulated drone (default calibration/sim.toml)")
+    p.add_argument("--max-flight-s", type=float, default=None, metavar="S",
+                   help="land after S seconds whatever happens (default mission_timeout_s + 60)")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import datetime
+    import logging
+    from pathlib import Path
+
+    from mavrl_deploy.config import load_config, load_sim_config
+    from mavrl_deploy.dryrun import DryRunError, dry_run
+    from mavrl_deploy.manifest import ManifestError
+    from sim_bridge.server import load_world_arg
+
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    cfg = load_config(args.config) if args.config else load_sim_config()
+    try:
+        world = load_world_arg(args.world)
+    except (ValueError, OSError) as exc:
+        print(f"mavrl dry-run: {exc}", file=sys.stderr)
+        return 2
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else Path(cfg.logging.directory) / f"dry-run-{stamp}"
+    print(f"mavrl dry-run: world {args.world} ({world.n_obstacles} obstacles), model {args.model}, output {out}",
+          flush=True)
+    try:
+        res = dry_run(cfg, world, out, goal_enu_m=args.goal, model_dir=args.model, max_flight_s=args.max_flight_s,
+                      print_fn=lambda line: print(line, flush=True))
+    except (DryRunError, ManifestError) as exc:
+        print(f"mavrl dry-run: {exc}", file=sys.stderr)
+        return 1
+    return 0 if res.summary.outcome == "arrived" and res.result.phase.value == "done" else 1

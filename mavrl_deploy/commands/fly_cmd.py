@@ -1,0 +1,129 @@
+"""`mavrl fly --config FILE --goal E N U`: the flight daemon against any MAVLink endpoint (the drone, PX4 SITL, `mavrl sim`)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+DESCRIPTION = """\
+Fly one mission: preflight checks, arm in the companion mode (PX4 OFFBOARD / ArduPilot GUIDED), take off
+to [flight] mission_altitude_m, let the policy fly to the goal (E N U metres in the autopilot's local ENU
+frame), hover, land. Every failsafe of mavrl_deploy/safety.py applies. The camera comes from [camera] model:
+"d435i" = the RealSense (mavrl_deploy/sensors/realsense.py), "sim" = the `mavrl sim` camera socket (--camera).
+
+Under systemd (Type=notify) it sends READY=1, WATCHDOG=1 from the control loop and STATUS lines.
+SIGTERM or Ctrl-C: land if flying (give up if still on the ground), close the log, exit; a second Ctrl-C
+stops commanding at once (the autopilot's offboard-loss failsafe takes over). Exit status 0 = landed
+and disarmed, 1 = the mission ended otherwise (released to the autopilot, aborted, error).
+"""
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("fly", help="fly a mission with the flight daemon (hardware or any MAVLink endpoint)",
+                       description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", required=True, metavar="FILE", help="the drone's calibration file (TOML)")
+    p.add_argument("--goal", required=True, nargs=3, type=float, metavar=("E", "N", "U"),
+                   help="goal in the autopilot's local ENU frame, metres (U = altitude above the local origin)")
+    p.add_argument("--log-dir", default=None, metavar="DIR", help="flight log folder (default [logging] directory)")
+    p.add_argument("--mavlink", default=None, metavar="URL", help="override [mavlink] url, e.g. udpin:127.0.0.1:14540")
+    p.add_argument("--camera", default="unix:/tmp/mavrl-sim-camera.sock", metavar="ADDRESS",
+                   help="sim camera address when [camera] model = \"sim\" (default unix:/tmp/mavrl-sim-camera.sock)")
+    p.add_argument("--model", default=None, metavar="DIR", help="model folder (default [policy] model_dir)")
+    p.set_defaults(func=_run)
+
+
+def make_depth_source(cfg, args, link, clock):
+    """The DepthSource [camera] model names; raises SystemExit-worthy RuntimeError with the fix when unavailable."""
+    model = cfg.camera.model
+    if model == "sim":
+        from mavrl_deploy.sensors.sim import SimCameraSource, telemetry_boot_offset
+
+        return SimCameraSource(args.camera, lambda: telemetry_boot_offset(link))
+    if model == "d435i":
+        try:
+            from mavrl_deploy.sensors.realsense import RealSenseDepthSource
+        except ImportError as exc:
+            raise RuntimeError(f"[camera] model = \"d435i\" needs mavrl_deploy/sensors/realsense.py and pyrealsense2 "
+                               f"(pip install 'mavrl[realsense]'): {exc}") from exc
+        return RealSenseDepthSource(cfg.camera, clock, realsense=cfg.realsense)
+    raise RuntimeError(f"[camera] model = {model!r} cannot fly: use \"d435i\" on the drone or \"sim\" against `mavrl sim`")
+
+
+def _run(args: argparse.Namespace) -> int:
+    import dataclasses
+    import logging
+    import signal
+    from pathlib import Path
+
+    from mavrl_deploy.clock import MonotonicClock
+    from mavrl_deploy.config import load_config
+    from mavrl_deploy.flight import FlightLoop
+    from mavrl_deploy.flightlog import FlightLogError, FlightLogWriter, default_log_path
+    from mavrl_deploy.manifest import ManifestError
+    from mavrl_deploy.mavlink_link import MavlinkError, MavlinkLink
+    from mavrl_deploy.mpc import AccelMpc
+    from mavrl_deploy.policy import OnnxPolicy
+    from mavrl_deploy.safety import Phase
+    from mavrl_deploy.systemd_notify import SystemdNotifier
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    cfg = load_config(args.config)
+    if args.mavlink:
+        cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, url=args.mavlink))
+    if args.log_dir:
+        cfg = dataclasses.replace(cfg, logging=dataclasses.replace(cfg.logging, directory=args.log_dir))
+    notifier = SystemdNotifier()
+    notifier.status("loading the model and the MPC")
+    try:
+        policy = OnnxPolicy.load(args.model or cfg.policy.model_dir, cfg.policy)
+    except (ManifestError, OSError) as exc:
+        print(f"mavrl fly: cannot load the model: {exc}", file=sys.stderr)
+        return 1
+    mpc = AccelMpc(cfg.airframe, cfg.mpc)
+    clock = MonotonicClock()
+    try:
+        link = MavlinkLink(cfg.mavlink, clock)
+    except MavlinkError as exc:
+        print(f"mavrl fly: {exc}", file=sys.stderr)
+        return 1
+    try:
+        depth = make_depth_source(cfg, args, link, clock)
+    except (RuntimeError, ValueError, OSError) as exc:
+        link.close()
+        print(f"mavrl fly: {exc}", file=sys.stderr)
+        return 1
+    log_path = default_log_path(cfg.logging, "flight")
+    try:
+        writer = FlightLogWriter(log_path, clock, cfg.logging,
+                                 metadata={"kind": "flight", "config": str(Path(args.config).resolve()), "name": cfg.name,
+                                           "goal_enu_m": " ".join(str(g) for g in args.goal), "model": str(policy.model_dir)})
+    except FlightLogError as exc:
+        depth.close()
+        link.close()
+        print(f"mavrl fly: {exc}", file=sys.stderr)
+        return 1
+    loop = FlightLoop(cfg, link, depth, policy, mpc, writer, clock, args.goal, notifier=notifier)
+    signals = {"n": 0}
+
+    def on_signal(signum, _frame):
+        signals["n"] += 1
+        if signals["n"] > 1 and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        loop.request_abort(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    print(f"mavrl fly: {cfg.name} on {cfg.mavlink.url}, goal ENU {args.goal}, log {log_path}", flush=True)
+    try:
+        result = loop.run()
+    except KeyboardInterrupt:
+        print("mavrl fly: interrupted twice: stopped commanding (the autopilot's offboard-loss failsafe takes over)",
+              file=sys.stderr)
+        return 1
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        notifier.close()
+    st = result.stats
+    print(f"mavrl fly: ended in {result.phase.value}; tick p50 {st['tick_ms_p50']:.2f} ms, p99 {st['tick_ms_p99']:.2f} ms, "
+          f"overruns {st['overruns']}, MPC fallbacks {st['mpc_fallbacks']}; log {log_path}", flush=True)
+    return 0 if result.phase == Phase.DONE else 1

@@ -1,0 +1,210 @@
+"""`mavrl service install|uninstall`: put systemd/mavrl-flight.service and /etc/mavrl/drone.toml in place for this
+install of mavrl (ExecStart = this environment's `mavrl`), and run or print the systemctl steps."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+UNIT_NAME = "mavrl-flight.service"
+# `mavrl fly` needs --goal; the unit reads it from /etc/mavrl/mavrl.env (EnvironmentFile=). Unbraced $VAR in
+# ExecStart splits on whitespace (systemd.service(5) "Command lines"), so MAVRL_GOAL="E N U" gives three arguments.
+GOAL_ARG = "--goal $MAVRL_GOAL"
+ENV_FILE = "/etc/mavrl/mavrl.env"
+
+
+class ServiceError(RuntimeError):
+    """The unit template is missing, a path is wrong, or a system command failed (names it)."""
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("service", help="install or remove the mavrl-flight systemd service",
+                       description="Install: writes ROOT/etc/systemd/system/mavrl-flight.service with ExecStart set to "
+                                   "this environment's mavrl, creates ROOT/etc/mavrl/ with drone.toml (kept if "
+                                   "present), then runs useradd/chown/systemctl (with --root: only prints them).")
+    s = p.add_subparsers(dest="service_cmd", required=True, metavar="{install,uninstall}")
+    for name, helptext in (("install", "write the unit and /etc/mavrl/drone.toml, enable the service"),
+                           ("uninstall", "disable the service and remove the unit (the config stays)")):
+        c = s.add_parser(name, help=helptext)
+        c.add_argument("--root", default=None, help="install under this directory instead of / and only print the "
+                                                    "system commands (for tests and image builds)")
+        c.add_argument("--user", default="mavrl", help="the service user (created if missing; default mavrl)")
+        if name == "install":
+            c.add_argument("--config", default=None, help="calibration file to install as /etc/mavrl/drone.toml "
+                                                          "(default calibration/example-5inch.toml)")
+            c.add_argument("--exec", dest="exec_path", default=None,
+                           help="the mavrl executable for ExecStart (default: the one next to this Python)")
+            c.add_argument("--goal", nargs=3, type=float, metavar=("E", "N", "U"), default=None,
+                           help="mission goal (local ENU, m) written to /etc/mavrl/mavrl.env as MAVRL_GOAL; needed "
+                                "unless that file already sets it")
+            c.add_argument("--force", action="store_true", help="overwrite an existing /etc/mavrl/drone.toml")
+            c.set_defaults(func=_install)
+        else:
+            c.add_argument("--purge", action="store_true", help="also remove /etc/mavrl/")
+            c.set_defaults(func=_uninstall)
+
+
+def template_path() -> Path:
+    from mavrl_deploy.config import PACKAGE_ROOT
+
+    return PACKAGE_ROOT / "systemd" / UNIT_NAME
+
+
+def default_exec() -> Path:
+    """This environment's `mavrl` console script (next to sys.executable; else on PATH)."""
+    here = Path(sys.executable).parent / "mavrl"
+    if here.is_file():
+        return here
+    found = shutil.which("mavrl")
+    if found:
+        return Path(found)
+    raise ServiceError(f"no `mavrl` executable next to {sys.executable} or on PATH; install the package "
+                       "(pip install -e .) or pass --exec")
+
+
+def render_unit(template: str, exec_path: str | Path, user: str) -> str:
+    """The unit text with ExecStart's program and User/Group set (everything else as shipped)."""
+    exec_path = str(exec_path)
+    if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,31}", user):
+        raise ServiceError(f"--user {user!r}: expected a plain user name (letters, digits, _ . -)")
+    if not os.path.isabs(exec_path) or any(c.isspace() for c in exec_path):
+        raise ServiceError(f"ExecStart program {exec_path!r}: expected an absolute path without spaces")
+    out, found = [], False
+    for line in template.splitlines():
+        if line.startswith("ExecStart="):
+            _, _, rest = line[len("ExecStart="):].partition(" ")
+            if "--goal" not in rest.split():
+                rest = f"{rest} {GOAL_ARG}".strip()
+            line = f"ExecStart={exec_path} {rest}".rstrip()
+            found = True
+        elif line.startswith("User="):
+            line = f"User={user}"
+        elif line.startswith("Group="):
+            line = f"Group={user}"
+        out.append(line)
+    if not found:
+        raise ServiceError(f"{template_path()}: no ExecStart= line in the unit template")
+    return "\n".join(out) + "\n"
+
+
+def _under(root: Path, absolute: str) -> Path:
+    return root / absolute.lstrip("/")
+
+
+def install_commands(user: str) -> list[list[str]]:
+    return [
+        ["sh", "-c", f"id -u {user} >/dev/null 2>&1 || useradd --system --no-create-home --shell /usr/sbin/nologin "
+                     f"--groups dialout,plugdev,video {user}"],
+        ["chown", "-R", f"root:{user}", "/etc/mavrl"],
+        ["systemctl", "daemon-reload"],
+        ["systemctl", "enable", UNIT_NAME],
+    ]
+
+
+def uninstall_commands() -> list[list[str]]:
+    return [["systemctl", "disable", "--now", UNIT_NAME], ["systemctl", "daemon-reload"]]
+
+
+def _run_or_print(cmds: list[list[str]], run: bool) -> None:
+    for cmd in cmds:
+        print(("run: " if run else "would run: ") + shlex.join(cmd))
+        if run:
+            res = subprocess.run(cmd, check=False)
+            if res.returncode != 0:
+                raise ServiceError(f"`{shlex.join(cmd)}` failed with exit code {res.returncode}")
+
+
+def _env_sets_goal(path: Path) -> bool:
+    if not path.is_file():
+        return False
+    return any(re.match(r"^\s*MAVRL_GOAL\s*=", ln) for ln in path.read_text(encoding="utf-8").splitlines())
+
+
+def install(root: Path | None, user: str, config: Path | None, exec_path: Path | None, force: bool,
+            goal: tuple[float, float, float] | None = None) -> int:
+    """Write the unit and the config under root (or /), then run (root None) or print the system commands."""
+    from mavrl_deploy.config import CALIBRATION_DIR, load_config
+
+    if root is None and os.geteuid() != 0:
+        raise ServiceError("installing into / needs root: run it with sudo (or pass --root DIR to stage files)")
+    base = root if root is not None else Path("/")
+    tpl = template_path()
+    if not tpl.is_file():
+        raise ServiceError(f"{tpl}: unit template not found; run from a source install of mavrl")
+    exe = exec_path or default_exec()
+    unit = render_unit(tpl.read_text(encoding="utf-8"), exe, user)
+    src_cfg = config or (CALIBRATION_DIR / "example-5inch.toml")
+    load_config(src_cfg)   # never install a file the daemon cannot load (raises ConfigError naming it)
+    env_path = _under(base, ENV_FILE)
+    if goal is None and not _env_sets_goal(env_path):
+        raise ServiceError(f"{env_path} does not set MAVRL_GOAL and no --goal E N U was given; `mavrl fly` needs a goal")
+    unit_path = _under(base, f"/etc/systemd/system/{UNIT_NAME}")
+    unit_path.parent.mkdir(parents=True, exist_ok=True)
+    unit_path.write_text(unit, encoding="utf-8")
+    unit_path.chmod(0o644)
+    print(f"wrote {unit_path} (ExecStart={exe}, User={user})")
+    etc = _under(base, "/etc/mavrl")
+    etc.mkdir(parents=True, exist_ok=True)
+    etc.chmod(0o750)
+    dst = etc / "drone.toml"
+    if dst.exists() and not force:
+        print(f"kept {dst} (exists; --force overwrites it)")
+    else:
+        shutil.copyfile(src_cfg, dst)
+        dst.chmod(0o640)
+        print(f"wrote {dst} from {src_cfg}")
+    if goal is not None:
+        kept = [ln for ln in env_path.read_text(encoding="utf-8").splitlines()
+                if not re.match(r"^\s*MAVRL_GOAL\s*=", ln)] if env_path.is_file() else []
+        env_path.write_text("\n".join(kept + [f'MAVRL_GOAL="{goal[0]:g} {goal[1]:g} {goal[2]:g}"']) + "\n",
+                            encoding="utf-8")
+        env_path.chmod(0o640)
+        print(f"wrote {env_path} (MAVRL_GOAL = {goal[0]:g} {goal[1]:g} {goal[2]:g})")
+    _run_or_print(install_commands(user), run=root is None)
+    print(f"start it with: systemctl start {UNIT_NAME}; follow it with: journalctl -u {UNIT_NAME} -f")
+    return 0
+
+
+def uninstall(root: Path | None, purge: bool) -> int:
+    if root is None and os.geteuid() != 0:
+        raise ServiceError("uninstalling from / needs root: run it with sudo (or pass --root DIR)")
+    base = root if root is not None else Path("/")
+    unit_path = _under(base, f"/etc/systemd/system/{UNIT_NAME}")
+    cmds = uninstall_commands()
+    _run_or_print(cmds[:1], run=root is None)   # stop before the unit file goes
+    if unit_path.exists():
+        unit_path.unlink()
+        print(f"removed {unit_path}")
+    else:
+        print(f"{unit_path}: not installed")
+    if purge:
+        etc = _under(base, "/etc/mavrl")
+        if etc.exists():
+            shutil.rmtree(etc)
+            print(f"removed {etc}")
+    _run_or_print(cmds[1:], run=root is None)
+    return 0
+
+
+def _install(args: argparse.Namespace) -> int:
+    try:
+        return install(Path(args.root) if args.root else None, args.user, Path(args.config) if args.config else None,
+                       Path(args.exec_path) if args.exec_path else None, args.force,
+                       tuple(args.goal) if args.goal else None)
+    except ServiceError as exc:
+        print(f"mavrl service install: {exc}", file=sys.stderr)
+        return 1
+
+
+def _uninstall(args: argparse.Namespace) -> int:
+    try:
+        return uninstall(Path(args.root) if args.root else None, args.purge)
+    except ServiceError as exc:
+        print(f"mavrl service uninstall: {exc}", file=sys.stderr)
+        return 1

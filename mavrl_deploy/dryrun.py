@@ -1,0 +1,441 @@
+"""Dry runs: the flight daemon's loop against the simulated drone, two processes over UDP (`mavrl dry-run`) or in lockstep.
+
+`dry_run()` starts `mavrl sim` as its own process (PX4-like autopilot over UDP + the depth camera socket),
+runs `flight.FlightLoop` in this process against it exactly as `mavrl fly` would (only the endpoints
+differ), then writes the MCAP log, a summary (outcome, time, path length, mean and max speed, loop timing
+p50/p99, MPC fallbacks) and a PNG of the trajectory over the obstacle map coloured by speed (paper Fig. 4b).
+
+`fly_lockstep()` runs the same loop against `sim_bridge.lockstep.LockstepSim` on a ManualClock (the sim
+steps while the loop "sleeps"): deterministic and faster than real time, for tests, fault injection and
+benchmarks. This module imports sim_bridge; the flight daemon (`mavrl fly`) does not import it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import typing
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mavrl_deploy.clock import MonotonicClock
+from mavrl_deploy.config import PACKAGE_ROOT, DroneConfig
+from mavrl_deploy.flight import FlightLoop, FlightResult
+
+# The sim process needs a few seconds to import, build its camera child and compile (cached) the ray caster.
+SIM_START_TIMEOUT_S = 90.0
+# Scheduling niceness of the sim process relative to the daemon (see _lower_priority).
+SIM_NICE = 5
+# Sim time past the end of the flight that fly_lockstep keeps stepping (so tests see where it settles).
+SETTLE_S = 3.0
+MODEL_MISSING_HELP = ("the model folder {path} does not exist (no manifest.json). Train and export one:\n"
+                      "  mavrl train all --run-dir runs/main && mavrl train publish --run-dir runs/main\n"
+                      "  mavrl export --checkpoint models/default/torch --out models/default\n"
+                      "or pass another exported model with --model DIR.")
+
+
+class DryRunError(RuntimeError):
+    """The dry run could not start (no model, the sim did not come up, a port is taken)."""
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that nobody holds right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def config_to_toml(cfg: DroneConfig) -> str:
+    """A DroneConfig as a TOML calibration file that load_config reads back to an equal config."""
+    def value(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, (tuple, list)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, float):
+            return repr(float(v))
+        return str(v)
+
+    lines = []
+    tables = []
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            tables.append((f.name, v))
+        else:
+            lines.append(f"{f.name} = {value(v)}")
+    for name, table in tables:
+        lines.append(f"\n[{name}]")
+        hints = typing.get_type_hints(type(table))
+        for f in dataclasses.fields(table):
+            v = getattr(table, f.name)
+            if hints[f.name] is float and isinstance(v, int):
+                v = float(v)
+            lines.append(f"{f.name} = {value(v)}")
+    return "\n".join(lines) + "\n"
+
+
+# --- summary and plot -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DryRunSummary:
+    """What `mavrl dry-run` prints (and bench/dry_run_success.py aggregates)."""
+
+    outcome: str                 # "arrived", "collision", "crashed", "timeout", "failsafe:<code>", "aborted:<code>"
+    final_phase: str
+    goal_enu_m: tuple[float, float, float]
+    mission_time_s: float        # avoid phase start -> goal reached (nan if never)
+    path_length_m: float         # horizontal path flown in the avoid phase
+    mean_speed_m_s: float        # path length / mission time (over the avoid phase if the goal was not reached)
+    max_speed_m_s: float
+    min_clearance_m: float       # closest approach to an obstacle surface (inf on an empty map)
+    final_goal_distance_m: float
+    tick_ms_p50: float
+    tick_ms_p99: float
+    avoid_tick_ms_p99: float
+    overruns: int
+    overrun_ms_max: float
+    mpc_fallbacks: int
+    policy_failures: int
+    events: tuple[str, ...]
+
+    def lines(self) -> list[str]:
+        g = self.goal_enu_m
+        return [
+            f"outcome: {self.outcome} (final phase {self.final_phase}); goal ENU ({g[0]:.1f}, {g[1]:.1f}, {g[2]:.1f}) m, "
+            f"{self.final_goal_distance_m:.2f} m from it at the end",
+            f"mission time {self.mission_time_s:.1f} s, path {self.path_length_m:.1f} m, mean speed "
+            f"{self.mean_speed_m_s:.2f} m/s, max speed {self.max_speed_m_s:.2f} m/s, closest obstacle "
+            f"{self.min_clearance_m:.2f} m",
+            f"loop: tick p50 {self.tick_ms_p50:.2f} ms, p99 {self.tick_ms_p99:.2f} ms (avoid phase p99 "
+            f"{self.avoid_tick_ms_p99:.2f} ms), overruns {self.overruns} (worst {self.overrun_ms_max:.1f} ms), "
+            f"MPC fallbacks {self.mpc_fallbacks}, policy failures {self.policy_failures}",
+        ]
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def summarize(result: FlightResult, world, goal_enu_m, radius_m: float, crashed: bool = False) -> DryRunSummary:
+    """Outcome and figures of one flight (AvoidBench success: within the goal tolerance with no collision)."""
+    from sim_bridge.world import distance_to_obstacles
+
+    ev = {e.code: e for e in result.events}
+    t, p, v = result.trajectory_t_s, result.trajectory_pos_enu_m, result.trajectory_vel_enu_m_s
+    t_avoid = next((e.t_s for e in result.events if e.code == "takeoff_done"), math.nan)
+    t_goal = ev["goal_reached"].t_s if "goal_reached" in ev else math.nan
+    left_avoid = (e.t_s for e in result.events if e.is_transition and e.from_phase.value == "avoid")
+    t_end_avoid = t_goal if math.isfinite(t_goal) else next(left_avoid, t[-1] if len(t) else math.nan)
+    sel = (t >= t_avoid) & (t <= t_end_avoid) if math.isfinite(t_avoid) else np.zeros(len(t), bool)
+    path = float(np.sum(np.linalg.norm(np.diff(p[sel][:, :2], axis=0), axis=1))) if sel.sum() > 1 else 0.0
+    duration = (t_end_avoid - t_avoid) if math.isfinite(t_avoid) and math.isfinite(t_end_avoid) else math.nan
+    speeds = np.linalg.norm(v[:, :2], axis=1) if len(v) else np.zeros(0)
+    airborne = p[:, 2] > 0.3 if len(p) else np.zeros(0, bool)
+    clearance = math.inf
+    if world is not None and airborne.any():
+        clearance = float(np.min(distance_to_obstacles(world, p[airborne])))
+    goal = np.asarray(goal_enu_m, dtype=float)
+    final_d = float(np.linalg.norm(goal[:2] - p[-1, :2])) if len(p) else math.nan
+    collided = crashed or clearance < radius_m
+    codes = [e.code for e in result.events]
+    failsafe = next((e.code for e in result.events if e.is_transition and e.to_phase.value in ("brake", "released")
+                     or (e.is_transition and e.to_phase.value == "land" and e.code not in ("hover_done", "stopped"))), None)
+    if collided:
+        outcome = "crashed" if crashed else "collision"
+    elif "goal_reached" in ev:
+        outcome = "arrived"
+    elif result.phase.value == "aborted":
+        outcome = f"aborted:{codes[-1] if codes else 'unknown'}"
+    elif "mission_timeout" in ev:
+        outcome = "timeout"
+    else:
+        outcome = f"failsafe:{failsafe}" if failsafe else f"ended:{result.phase.value}"
+    st = result.stats
+    return DryRunSummary(
+        outcome=outcome, final_phase=result.phase.value, goal_enu_m=tuple(float(x) for x in goal),
+        mission_time_s=float(t_goal - t_avoid) if math.isfinite(t_goal) and math.isfinite(t_avoid) else math.nan,
+        path_length_m=path, mean_speed_m_s=path / duration if duration and duration > 0 else math.nan,
+        max_speed_m_s=float(speeds[sel].max()) if sel.any() else (float(speeds.max()) if len(speeds) else math.nan),
+        min_clearance_m=clearance, final_goal_distance_m=final_d,
+        tick_ms_p50=st["tick_ms_p50"], tick_ms_p99=st["tick_ms_p99"], avoid_tick_ms_p99=st["avoid_tick_ms_p99"],
+        overruns=st["overruns"], overrun_ms_max=st["overrun_ms_max"], mpc_fallbacks=st["mpc_fallbacks"],
+        policy_failures=st["policy_failures"], events=tuple(str(e) for e in result.events))
+
+
+def plot_trajectory(world, result: FlightResult, goal_enu_m, path: str | Path, title: str = "") -> None:
+    """Top view: obstacles, start, goal and the flown path coloured by horizontal speed (paper Fig. 4b)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+    from matplotlib.patches import Circle, Ellipse, Polygon
+
+    p, v = result.trajectory_pos_enu_m, result.trajectory_vel_enu_m_s
+    fig, ax = plt.subplots(figsize=(7, 7.5))
+    if world is not None:
+        for x, y, r, _h in world.cylinders_m:
+            ax.add_patch(Circle((x, y), r, color="saddlebrown"))
+        for cx, cy, _cz, rx, ry, _rz in world.ellipsoids_m:
+            ax.add_patch(Ellipse((cx, cy), 2 * rx, 2 * ry, color="forestgreen", alpha=0.8))
+        for cx, cy, _cz, hx, hy, _hz, yaw in world.boxes_m:
+            c, s = math.cos(yaw), math.sin(yaw)
+            ax.add_patch(Polygon([(cx + c * sx * hx - s * sy * hy, cy + s * sx * hx + c * sy * hy)
+                                  for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))], color="slategray"))
+    goal = np.asarray(goal_enu_m, dtype=float)
+    pts = [goal[:2]]
+    if len(p) > 1:
+        speed = np.linalg.norm(v[:, :2], axis=1)
+        segs = np.stack([p[:-1, :2], p[1:, :2]], axis=1)
+        lc = LineCollection(segs, cmap="viridis", linewidths=2.5)
+        lc.set_array(0.5 * (speed[:-1] + speed[1:]))
+        ax.add_collection(lc)
+        fig.colorbar(lc, ax=ax, label="horizontal speed (m/s)", shrink=0.8)
+        ax.plot(*p[0, :2], "b^", ms=10, label="take-off")
+        pts.append(p[:, :2].min(axis=0))
+        pts.append(p[:, :2].max(axis=0))
+    ax.plot(*goal[:2], "r*", ms=14, label="goal")
+    if world is not None:
+        x0, x1, y0, y1 = world.bounds_xy_m
+        pts += [np.array([x0, y0]), np.array([x1, y1])]
+    lo, hi = np.min(pts, axis=0) - 2.0, np.max(pts, axis=0) + 2.0
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title or "dry run")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# --- the parts both kinds of dry run share --------------------------------------------------------
+
+
+def resolve_model(model_dir: str | Path) -> Path:
+    """The model folder: a relative path against the working directory when it holds a model there (a clone,
+    `pip install .`), else against the package root (PolicyConfig.model_dir's rule); DryRunError if absent."""
+    from mavrl_deploy.policy import resolve_model_dir
+
+    local = Path(model_dir)
+    path = local.resolve() if (local / "manifest.json").is_file() else resolve_model_dir(model_dir)
+    if not (path / "manifest.json").is_file():
+        raise DryRunError(MODEL_MISSING_HELP.format(path=path))
+    return path
+
+
+def load_policy_and_mpc(cfg: DroneConfig, model_dir: str | Path):
+    """(OnnxPolicy, AccelMpc): load and warm up the model, build (or load the cached) MPC."""
+    from mavrl_deploy.mpc import AccelMpc
+    from mavrl_deploy.policy import OnnxPolicy
+
+    policy = OnnxPolicy.load(resolve_model(model_dir), cfg.policy)
+    return policy, AccelMpc(cfg.airframe, cfg.mpc)
+
+
+# --- lockstep ---------------------------------------------------------------------------------------
+
+
+class LockstepClock:
+    """The flight loop's clock over a LockstepSim: `sleep_until` steps the simulation to that time.
+
+    `hooks` are called after every step with (sim time s); fault-injection tests use them.
+    """
+
+    def __init__(self, sim) -> None:
+        self.sim = sim
+        self.hooks: list[Callable[[float], None]] = []
+
+    def now(self) -> float:
+        return self.sim.clock.now()
+
+    def sleep_until(self, t_s: float) -> None:
+        dt = t_s - self.now()
+        if dt > 0.0:
+            self.sim.step(dt)
+        for hook in self.hooks:
+            hook(self.now())
+
+
+@dataclass
+class LockstepFlight:
+    """A lockstep flight's parts, kept so a test can inspect the sim after the loop has ended."""
+
+    result: FlightResult
+    sim: object
+    loop: FlightLoop
+    log_path: Path
+
+
+def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str | Path, *,
+                 hooks: tuple[Callable[[FlightLoop, object, float], None], ...] = (), max_sim_s: float = 120.0,
+                 settle_s: float = SETTLE_S, depth_source_factory=None, notifier=None) -> LockstepFlight:
+    """Fly one mission in lockstep over real UDP; `hooks(loop, sim, t_s)` run after every sim step.
+
+    After the loop ends, the sim keeps running `settle_s` more (nobody commanding), so the caller sees
+    where the vehicle settles (hovering in the autopilot's failsafe mode, or landed). The sim is closed.
+    """
+    from mavrl_deploy.flightlog import FlightLogWriter
+    from mavrl_deploy.mavlink_link import MavlinkLink
+    from mavrl_deploy.sensors.sim import LockstepDepthSource
+    from sim_bridge.lockstep import LockstepSim
+
+    port = free_udp_port()
+    sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=("127.0.0.1", port))
+    try:
+        clock = LockstepClock(sim)
+        link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{port}"), clock)
+        depth = LockstepDepthSource(sim) if depth_source_factory is None else depth_source_factory(sim)
+        writer = FlightLogWriter(log_path, clock, cfg.logging, metadata={"kind": "lockstep", "config": cfg.name})
+        loop = FlightLoop(cfg, link, depth, policy, mpc, writer, clock, goal_enu_m, notifier=notifier)
+        for hook in hooks:
+            clock.hooks.append(lambda t, h=hook: h(loop, sim, t))
+        result = loop.run(max_duration_s=max_sim_s)
+        clock.hooks.clear()
+        sim.step(settle_s)
+        return LockstepFlight(result, sim, loop, Path(log_path))
+    finally:
+        sim.close()
+
+
+# --- two processes ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class DryRunOutput:
+    summary: DryRunSummary
+    result: FlightResult
+    log_path: Path
+    plot_path: Path
+    summary_path: Path
+    sim_log_path: Path
+
+
+def _sim_command(config_path: Path, world_path: Path, listen_port: int, send_port: int, camera: str) -> list[str]:
+    return [sys.executable, "-m", "mavrl_deploy.cli", "sim", "--world", str(world_path), "--config", str(config_path),
+            "--listen", f"127.0.0.1:{listen_port}", "--send-to", f"127.0.0.1:{send_port}", "--camera", camera]
+
+
+def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, model_dir: str | Path | None = None,
+            max_flight_s: float | None = None, print_fn=print, policy=None, mpc=None,
+            notifier=None) -> DryRunOutput:
+    """Start `mavrl sim` as its own process, fly the flight loop against it over UDP, summarise and plot.
+
+    goal_enu_m defaults to the world's goal; model_dir to cfg.policy.model_dir. `policy`/`mpc` may be passed
+    in already loaded (benchmarks fly many maps with one). Writes flight.mcap, summary.json, trajectory.png,
+    sim.log, sim.pid and world.json to out_dir.
+    """
+    from mavrl_deploy.flightlog import FlightLogWriter
+    from mavrl_deploy.mavlink_link import MavlinkLink
+    from mavrl_deploy.sensors.sim import SimCameraSource, telemetry_boot_offset
+
+    goal = np.asarray(world.goal_enu_m if goal_enu_m is None else goal_enu_m, dtype=float)
+    if policy is None or mpc is None:
+        policy, mpc = load_policy_and_mpc(cfg, model_dir if model_dir is not None else cfg.policy.model_dir)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    world_path, config_path = out / "world.json", out / "sim_config.toml"
+    world.save(world_path)
+    config_path.write_text(config_to_toml(cfg), encoding="utf-8")
+    sock_dir = Path(tempfile.mkdtemp(prefix="mavrl-dry-"))   # short path: AF_UNIX addresses are <= 107 bytes
+    camera = f"unix:{sock_dir / 'camera.sock'}"
+    sim_port, daemon_port = free_udp_port(), free_udp_port()
+    sim_log = out / "sim.log"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(PACKAGE_ROOT), env.get("PYTHONPATH")]))
+    clock = MonotonicClock()
+    log_path = out / "flight.mcap"
+    with open(sim_log, "wb") as sim_out:
+        proc = subprocess.Popen(_sim_command(config_path, world_path, sim_port, daemon_port, camera), stdout=sim_out,
+                                stderr=subprocess.STDOUT, env=env, start_new_session=True, preexec_fn=_lower_priority)
+    (out / "sim.pid").write_text(f"{proc.pid}\n")     # so whoever kills this process can stop the sim too
+    try:
+        link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{daemon_port}"), clock)
+        depth = SimCameraSource(camera, lambda: telemetry_boot_offset(link))
+        try:
+            _wait_for_sim(proc, link, depth, sim_log)
+        except BaseException:
+            depth.close()
+            link.close()
+            raise
+        writer = FlightLogWriter(log_path, clock, cfg.logging,
+                                 metadata={"kind": "dry-run", "config": cfg.name, "world_seed": str(world.seed),
+                                           "goal_enu_m": json.dumps(goal.tolist()), "model": str(policy.model_dir)})
+        loop = FlightLoop(cfg, link, depth, policy, mpc, writer, clock, goal, notifier=notifier)
+        previous = signal.getsignal(signal.SIGTERM) if _main_thread() else None
+        if previous is not None:
+            signal.signal(signal.SIGTERM, lambda *_: loop.request_abort("SIGTERM"))
+        try:
+            result = loop.run(max_duration_s=max_flight_s or cfg.flight.mission_timeout_s + 60.0)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
+    finally:
+        _stop(proc)
+        shutil.rmtree(sock_dir, ignore_errors=True)
+    crashed = "Crash detected" in sim_log.read_text(errors="replace")
+    summary = summarize(result, world, goal, cfg.airframe.radius_m, crashed=crashed)
+    plot_path = out / "trajectory.png"
+    plot_trajectory(world, result, goal, plot_path,
+                    title=f"dry run, world seed {world.seed} (Poisson r = {world.poisson_radius_m:.1f} m): {summary.outcome}")
+    summary_path = out / "summary.json"
+    summary_path.write_text(json.dumps({**summary.as_dict(), "stats": result.stats}, indent=2, default=str))
+    for line in summary.lines():
+        print_fn(line)
+    print_fn(f"log {log_path}, plot {plot_path}, summary {summary_path}")
+    return DryRunOutput(summary, result, log_path, plot_path, summary_path, sim_log)
+
+
+def _lower_priority() -> None:
+    """In the sim's child before exec: on the drone the autopilot and the camera have their own processors, so
+    on a shared dry-run machine the daemon, not the simulator, should win the CPU (the sim then drops camera
+    frames, which the supervisor handles as stale depth, as it would a real camera's)."""
+    os.nice(SIM_NICE)
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def _wait_for_sim(proc: subprocess.Popen, link, depth, sim_log: Path) -> None:
+    """Until the sim's heartbeat and first camera frame arrive (or it dies / times out)."""
+    deadline = time.monotonic() + SIM_START_TIMEOUT_S
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise DryRunError(f"the sim process exited with status {proc.returncode}; its output:\n"
+                              + sim_log.read_text(errors="replace")[-2000:])
+        link.poll()
+        if link.telemetry is not None and depth.latest() is not None:
+            return
+        time.sleep(0.02)
+    raise DryRunError(f"no heartbeat and camera frame from the sim within {SIM_START_TIMEOUT_S:.0f} s; its output:\n"
+                      + sim_log.read_text(errors="replace")[-2000:])
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5.0)

@@ -1,0 +1,46 @@
+"""MAVLink 2 signature checking that verifies the signature BEFORE it trusts the packet's timestamp.
+
+pymavlink's stock `MAVLink.check_signature` records a packet's (link, system, component) timestamp
+before the HMAC comparison, so a single unsigned-but-well-formed packet with a forged huge timestamp
+makes every genuine packet after it look like a replay: one packet, no key needed, and the daemon
+is cut off from its autopilot. Both the flight link and the sim autopilot use this check instead.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import types
+
+# A new (link, system, component) stream may start at most this far (10 us units = 60 s) before the
+# newest timestamp we know: older is a recorded session played back (MAVLink signing spec: 1 minute).
+NEW_STREAM_WINDOW = 6_000_000
+
+
+def check_signature_strict(signing, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """True iff the 6-byte signature of `msgbuf` matches `signing.secret_key` and its timestamp is new.
+
+    `signing` is pymavlink's MAVLinkSigning state; only a packet that passes the HMAC may move the
+    stream's timestamp or the link's clock."""
+    digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+    if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+        return False
+    link_id = msgbuf[-13]
+    timestamp = int.from_bytes(bytes(msgbuf[-12:-6]), "little")
+    stream = (link_id, src_system, src_component)
+    last = signing.stream_timestamps.get(stream)
+    if last is not None and timestamp <= last:
+        return False        # a replay (or a reordered duplicate)
+    if last is None and timestamp + NEW_STREAM_WINDOW < signing.timestamp:
+        return False        # a new stream far in the past
+    signing.stream_timestamps[stream] = timestamp
+    signing.timestamp = max(signing.timestamp, timestamp)
+    return True
+
+
+def install_strict_check(mav) -> None:
+    """Replace `check_signature` on one pymavlink MAVLink parser instance with the strict check."""
+    def _check(self, msgbuf, srcSystem, srcComponent):  # noqa: N803 - pymavlink's argument names
+        return check_signature_strict(self.signing, msgbuf, srcSystem, srcComponent)
+
+    mav.check_signature = types.MethodType(_check, mav)

@@ -1,0 +1,163 @@
+"""`mavrl dry-run`: the daemon and the sim autopilot in two processes over UDP, in real time; SIGKILL and SIGTERM mid-flight.
+
+These run the real command line (`python -m mavrl_deploy.cli dry-run`), which itself starts `mavrl sim` as a
+third process. They fly the goal-seeking test model (tests/test_flight.py) on an obstacle-free map with the
+goal straight ahead, so arrival is required, and a 212x120 camera so the sim renders in real time on a
+loaded 2-core machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_flight import build_models, mission_goal, small_config
+
+from mavrl_deploy.config import PACKAGE_ROOT, load_config
+from mavrl_deploy.dryrun import config_to_toml
+from mavrl_deploy.flightlog import TOPICS, FlightLogReader
+
+
+@pytest.fixture(scope="session")
+def flight_models(tmp_path_factory):
+    return build_models(tmp_path_factory.getbasetemp() / "flight-models")
+
+
+@pytest.fixture(scope="module")
+def mission(tmp_path_factory):
+    """(config file, world file, cfg, world) for an obstacle-free dry run."""
+    from sim_bridge.world import generate_world
+
+    base = tmp_path_factory.mktemp("dry")
+    cfg = small_config()
+    cfg_path = base / "small.toml"
+    cfg_path.write_text(config_to_toml(cfg))
+    world = generate_world(1, obstacle_free=True)
+    world_path = base / "empty.json"
+    world.save(world_path)
+    return cfg_path, world_path, cfg, world
+
+
+def dry_run_cmd(mission, model: Path, out: Path, ahead_m: float) -> list[str]:
+    cfg_path, world_path, cfg, world = mission
+    goal = mission_goal(world, cfg, ahead_m)
+    return [sys.executable, "-m", "mavrl_deploy.cli", "dry-run", "--world", str(world_path), "--config", str(cfg_path),
+            "--model", str(model), "--out", str(out), "--goal", *(f"{g:.3f}" for g in goal)]
+
+
+def env() -> dict:
+    return dict(os.environ, PYTHONPATH=str(PACKAGE_ROOT))
+
+
+def wait_for_text(path: Path, text: str, timeout_s: float, proc: subprocess.Popen) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if path.is_file() and text in path.read_text(errors="replace"):
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"dry-run exited ({proc.returncode}) before {text!r}:\n{proc.stdout.read()}")
+        time.sleep(0.1)
+    raise AssertionError(f"no {text!r} in {path} within {timeout_s} s")
+
+
+def stop_sim(out: Path) -> None:
+    pid_file = out / "sim.pid"
+    if pid_file.is_file():
+        try:
+            os.kill(int(pid_file.read_text()), signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+
+
+def test_config_toml_round_trip(tmp_path):
+    cfg = small_config(brake_timeout_s=2.5)
+    path = tmp_path / "c.toml"
+    path.write_text(config_to_toml(cfg))
+    assert load_config(path) == cfg
+
+
+def test_missing_model_says_what_to_do(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "mavrl_deploy.cli", "dry-run", "--model", str(tmp_path / "none"),
+                        "--out", str(tmp_path / "out")], capture_output=True, text=True, env=env(), timeout=120)
+    assert r.returncode == 1
+    assert "mavrl export --checkpoint models/default/torch --out models/default" in r.stderr
+    assert "--model DIR" in r.stderr
+
+
+@pytest.mark.integration
+def test_two_process_mission_takeoff_goal_landing(flight_models, mission, tmp_path):
+    out = tmp_path / "run"
+    r = subprocess.run(dry_run_cmd(mission, flight_models["goal"], out, 3.0), capture_output=True, text=True, env=env(),
+                       timeout=240)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "outcome: arrived" in r.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outcome"] == "arrived" and summary["final_phase"] == "done"
+    assert (out / "trajectory.png").stat().st_size > 10_000
+    sim_log = (out / "sim.log").read_text()
+    assert "Takeoff detected" in sim_log and "Disarmed by landing" in sim_log and "Crash" not in sim_log
+    with FlightLogReader(out / "flight.mcap") as reader:
+        s = reader.summary()
+        events = {e["code"]: e["t_s"] for e in reader.events()}
+        rate_t = np.array([m.payload["t_s"] for m in reader.messages(["/setpoint"]) if m.payload["kind"] == "rates"
+                           and events["takeoff_done"] < m.payload["t_s"] < events["goal_reached"]])
+    assert s.complete and set(TOPICS) <= set(s.topics), set(TOPICS) - set(s.topics)
+    # Real time on a shared machine: the loop must hold at least the issue's 50 Hz floor (configured 100 Hz).
+    assert len(rate_t) / (events["goal_reached"] - events["takeoff_done"]) >= 50.0
+    assert np.max(np.diff(rate_t)) < 0.25     # never a gap near PX4's 1 s offboard-loss timeout
+
+
+@pytest.mark.integration
+def test_sigkill_log_reads_to_last_flushed_second(flight_models, mission, tmp_path):
+    out = tmp_path / "kill"
+    proc = subprocess.Popen(dry_run_cmd(mission, flight_models["goal"], out, 20.0), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=env())
+    try:
+        wait_for_text(out / "sim.log", "Takeoff detected", 120.0, proc)
+        time.sleep(3.0)
+        t_kill = time.monotonic()        # the flight log's clock (MonotonicClock) on this host
+        proc.kill()
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        stop_sim(out)
+    flush_s = small_config().logging.flush_period_s
+    with FlightLogReader(out / "flight.mcap") as reader:
+        s = reader.summary()
+        codes = [e["code"] for e in reader.events()]
+    assert not s.complete                          # no footer: the writer died
+    assert "takeoff_done" in codes or "armed" in codes
+    # Everything up to the last flush (<= flush_period_s before the kill) is readable; 0.5 s slack for a loaded machine.
+    assert s.end_s >= t_kill - flush_s - 0.5, (s.end_s, t_kill)
+    assert {"/telemetry", "/setpoint", "/supervisor/event", "/loop_timing"} <= set(s.topics)
+
+
+@pytest.mark.integration
+def test_sigterm_mid_flight_lands_and_closes_log(flight_models, mission, tmp_path):
+    out = tmp_path / "term"
+    proc = subprocess.Popen(dry_run_cmd(mission, flight_models["goal"], out, 20.0), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=env())
+    try:
+        wait_for_text(out / "sim.log", "Takeoff detected", 120.0, proc)
+        time.sleep(3.0)
+        proc.send_signal(signal.SIGTERM)
+        stdout, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        stop_sim(out)
+    assert proc.returncode == 1, stdout          # not arrived: landed on the way
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["final_phase"] == "done"
+    assert any("abort_requested: SIGTERM" in e for e in summary["events"])
+    assert "Disarmed by landing" in (out / "sim.log").read_text()
+    with FlightLogReader(out / "flight.mcap") as reader:
+        assert reader.summary().complete

@@ -1,0 +1,102 @@
+"""systemd/mavrl-flight.service verifies with systemd-analyze (ExecStart pointed at this environment's real `mavrl`),
+and `mavrl service install|uninstall --root DIR` stages the unit, /etc/mavrl/drone.toml and mavrl.env, printing
+(not running) the system commands."""
+
+import shutil
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from mavrl_deploy.cli import main
+from mavrl_deploy.commands.service_cmd import ServiceError, default_exec, render_unit, template_path
+from mavrl_deploy.config import load_config
+
+SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
+needs_analyze = pytest.mark.skipif(SYSTEMD_ANALYZE is None, reason="systemd-analyze is not installed (Debian: apt-get "
+                                                                   "install systemd); the unit cannot be verified here")
+
+
+def _verify(unit: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([SYSTEMD_ANALYZE, "verify", str(unit)], capture_output=True, text=True, timeout=60)
+
+
+def test_shipped_unit_has_the_required_settings():
+    text = template_path().read_text()
+    for line in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "User=mavrl", "StateDirectory=mavrl",
+                 "LogsDirectory=mavrl", "NoNewPrivileges=yes", "ProtectSystem=strict", "ProtectHome=yes", "PrivateTmp=yes",
+                 "DeviceAllow=char-usb_device", "DeviceAllow=/dev/ttyTHS1", "--config /etc/mavrl/drone.toml"):
+        assert line in text, line
+
+
+@needs_analyze
+def test_unit_verifies_with_the_real_mavrl(tmp_path):
+    unit = tmp_path / "mavrl-flight.service"
+    unit.write_text(render_unit(template_path().read_text(), default_exec(), "mavrl"))
+    res = _verify(unit)
+    assert res.returncode == 0, res.stdout + res.stderr
+    # The check is real: a missing program fails it.
+    bad = tmp_path / "bad" / "mavrl-flight.service"
+    bad.parent.mkdir()
+    bad.write_text(render_unit(template_path().read_text(), tmp_path / "no-such-mavrl", "mavrl"))
+    res = _verify(bad)
+    assert res.returncode != 0 and "no-such-mavrl" in (res.stdout + res.stderr)
+
+
+def test_render_unit_sets_exec_user_and_goal():
+    unit = render_unit(template_path().read_text(), "/usr/local/bin/mavrl", "pilot")
+    exec_line = next(ln for ln in unit.splitlines() if ln.startswith("ExecStart="))
+    assert exec_line.startswith("ExecStart=/usr/local/bin/mavrl fly --config /etc/mavrl/drone.toml")
+    assert exec_line.split().count("--goal") == 1 and "--goal $MAVRL_GOAL" in exec_line
+    assert "User=pilot" in unit and "Group=pilot" in unit
+    with pytest.raises(ServiceError, match="absolute path"):
+        render_unit(template_path().read_text(), "mavrl", "mavrl")
+    with pytest.raises(ServiceError, match="plain user name"):
+        render_unit(template_path().read_text(), "/usr/bin/mavrl", "x; rm -rf /")
+
+
+def test_service_install_and_uninstall_under_root(tmp_path, capsys):
+    root = tmp_path / "root"
+    assert main(["service", "install", "--root", str(root)]) == 1   # no goal anywhere: refused, nothing written
+    assert "MAVRL_GOAL" in capsys.readouterr().err
+    assert not (root / "etc/systemd/system/mavrl-flight.service").exists()
+
+    assert main(["service", "install", "--root", str(root), "--user", "mavrl", "--goal", "0", "30", "2.5"]) == 0
+    out = capsys.readouterr().out
+    unit = root / "etc/systemd/system/mavrl-flight.service"
+    text = unit.read_text()
+    assert f"ExecStart={Path(sys.executable).parent / 'mavrl'} fly" in text
+    assert stat.S_IMODE(unit.stat().st_mode) == 0o644
+    etc = root / "etc/mavrl"
+    assert stat.S_IMODE(etc.stat().st_mode) == 0o750
+    assert load_config(etc / "drone.toml").name == "my-5inch"      # the documented template, loadable
+    assert 'MAVRL_GOAL="0 30 2.5"' in (etc / "mavrl.env").read_text()
+    for cmd in ("would run: systemctl daemon-reload", "would run: systemctl enable mavrl-flight.service", "useradd --system"):
+        assert cmd in out
+    assert "run: systemctl" not in out.replace("would run: systemctl", "")   # nothing ran
+
+    # A second install keeps the operator's config and goal unless told otherwise.
+    (etc / "drone.toml").write_text((etc / "drone.toml").read_text().replace('name = "my-5inch"', 'name = "edited"'))
+    assert main(["service", "install", "--root", str(root)]) == 0
+    assert load_config(etc / "drone.toml").name == "edited"
+    assert "kept" in capsys.readouterr().out
+    if SYSTEMD_ANALYZE:
+        res = _verify(unit)
+        assert res.returncode == 0, res.stdout + res.stderr
+
+    assert main(["service", "uninstall", "--root", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert not unit.exists() and (etc / "drone.toml").exists()       # config stays
+    assert "would run: systemctl disable --now mavrl-flight.service" in out
+    assert main(["service", "uninstall", "--root", str(root), "--purge"]) == 0
+    assert not etc.exists()
+
+
+def test_install_refuses_a_bad_config(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[airframe]\nmass_kg = -1\n")
+    assert main(["service", "install", "--root", str(tmp_path / "r"), "--config", str(bad), "--goal", "0", "0", "2"]) == 1
+    assert "airframe.mass_kg" in capsys.readouterr().err
+    assert not (tmp_path / "r/etc/systemd/system/mavrl-flight.service").exists()
