@@ -38,6 +38,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     pb = s.add_parser("publish", help="copy the stage-5 fp32 weights to models/default/torch/ (for export)")
     pb.add_argument("--run-dir", type=Path, default=Path("runs/default"), help="run directory (default runs/default)")
     pb.add_argument("--dest", type=Path, help="destination (default models/default/torch)")
+    pb.add_argument("--checkpoint", type=Path, help="checkpoint to publish (default RUN_DIR/stage5_ppo/ckpt)")
+    pb.add_argument("--eval-dir", type=Path, help="folder with its eval.md / eval.json (default RUN_DIR/eval)")
     pb.set_defaults(func=_publish)
 
 
@@ -145,6 +147,6 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _publish(args: argparse.Namespace) -> int:
     from mavrl_deploy.learning.pipeline import DEFAULT_PUBLISH_DIR, publish
 
-    for path in publish(args.run_dir, args.dest or DEFAULT_PUBLISH_DIR):
+    for path in publish(args.run_dir, args.dest or DEFAULT_PUBLISH_DIR, args.checkpoint, args.eval_dir):
         print(path)
     return 0

@@ -88,11 +88,13 @@ def run_all(run_dir: Path, cfg: TrainConfig, resume: bool, evaluate: bool = True
     return out
 
 
-def publish(run_dir: Path, dest: Path = DEFAULT_PUBLISH_DIR) -> list[Path]:
-    """Copy the stage-5 checkpoint (fp32 weights + config.json) and its figures to dest; returns the files written."""
+def publish(run_dir: Path, dest: Path = DEFAULT_PUBLISH_DIR, src: Path | None = None, eval_dir: Path | None = None) -> list[Path]:
+    """Copy the stage-5 checkpoint (fp32 weights + config.json; `src` for another one, e.g. a frozen snapshot) and the
+    run's figures to dest, with the evaluation table from eval_dir (default RUN_DIR/eval); returns the files written."""
     from mavrl_deploy.learning.checkpoint import CHECKPOINT_FILES, load_checkpoint, save_checkpoint
 
-    src = run_dir / "stage5_ppo" / "ckpt"
+    src = src or run_dir / "stage5_ppo" / "ckpt"
+    eval_dir = eval_dir or run_dir / "eval"
     # Load (refuses a missing or inconsistent checkpoint before anything is overwritten) and save again, so the
     # published config.json has this version's standard fields (the depth spec record among them).
     vae, memory, actor, cfg = load_checkpoint(src)
@@ -106,7 +108,7 @@ def publish(run_dir: Path, dest: Path = DEFAULT_PUBLISH_DIR) -> list[Path]:
               run_dir / "stage3_vae" / "curves.png": "curves_stage3_vae.png",
               run_dir / "stage4_memory" / "curves.png": "curves_stage4_memory.png",
               run_dir / "stage4_memory" / "table2.md": "lstm_table2.md",
-              run_dir / "eval" / "eval.md": "eval.md", run_dir / "eval" / "eval.json": "eval.json"}
+              eval_dir / "eval.md": "eval.md", eval_dir / "eval.json": "eval.json"}
     for s, name in extras.items():
         if s.is_file():
             shutil.copy2(s, dest.parent / name)
