@@ -154,14 +154,17 @@ def test_tiny_pipeline_end_to_end_resume_and_publish(tmp_path, capsys):
     ev = json.loads((run / "eval" / "eval.json").read_text())
     assert set(ev["groups"]) == {"sparse", "dense"} and ev["groups"]["dense"]["episodes"] == 2
     # An existing run is refused without --resume; with it, stage 5 extends to the new budget.
-    with pytest.raises(FileExistsError, match="--resume"):
-        main(["train", "ppo", "--run-dir", str(run)])
+    assert main(["train", "ppo", "--run-dir", str(run)]) == 1
+    assert "--resume" in capsys.readouterr().err
     assert main(["train", "ppo", "--run-dir", str(run), "--resume", "--ppo-steps", "300"]) == 0
     assert load_checkpoint(run / "stage5_ppo" / "ckpt")[3]["training"]["num_timesteps"] == 300
     # Publish copies the fp32 weights (what export reads) and refuses nothing here.
     dest = tmp_path / "models" / "default" / "torch"
     assert main(["train", "publish", "--run-dir", str(run), "--dest", str(dest)]) == 0
     assert {p.name for p in dest.iterdir()} == {"vae.pt", "memory.pt", "policy.pt", "config.json"}
+    (dest.parent / "manifest.json").write_text("{}")  # an exported model folder: publish refuses to break it
+    assert main(["train", "publish", "--run-dir", str(run), "--dest", str(dest)]) == 1
+    assert "manifest.json" in capsys.readouterr().err
     _, _, actor2, _ = load_checkpoint(dest)
     obs = torch.randn(2, OBS_DIM)
     torch.testing.assert_close(actor2(obs), load_checkpoint(run / "stage5_ppo" / "ckpt")[2](obs))

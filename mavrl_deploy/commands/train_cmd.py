@@ -26,7 +26,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             c.add_argument("--recon", nargs=3, metavar=("PAST", "CURRENT", "FUTURE"), type=int, choices=(0, 1),
                            help="lambda per reconstruction term, e.g. --recon 1 1 0 (the default: I_t & I_t-T)")
             c.add_argument("--horizon", type=int, choices=(10, 20), help="T in policy steps (0.1 s each); default 10")
-        c.set_defaults(func=_run_stage, stage_name=name)
+        c.set_defaults(func=_guarded(_run_stage), stage_name=name)
     e = s.add_parser("evaluate", help="fly a checkpoint on unseen seeded maps; prints success_sparse= ... speed_dense_m_s=")
     e.add_argument("--run-dir", type=Path, default=Path("runs/default"), help="run directory (default runs/default)")
     e.add_argument("--checkpoint", type=Path, help="checkpoint directory (default RUN_DIR/stage5_ppo/ckpt)")
@@ -34,13 +34,30 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--maps", type=int, default=10, help="maps per group (default 10)")
     e.add_argument("--out", type=Path, help="where eval.json / eval.md go (default RUN_DIR/eval)")
     e.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
-    e.set_defaults(func=_evaluate)
+    e.set_defaults(func=_guarded(_evaluate))
     pb = s.add_parser("publish", help="copy the stage-5 fp32 weights to models/default/torch/ (for export)")
     pb.add_argument("--run-dir", type=Path, default=Path("runs/default"), help="run directory (default runs/default)")
     pb.add_argument("--dest", type=Path, help="destination (default models/default/torch)")
     pb.add_argument("--checkpoint", type=Path, help="checkpoint to publish (default RUN_DIR/stage5_ppo/ckpt)")
     pb.add_argument("--eval-dir", type=Path, help="folder with its eval.md / eval.json (default RUN_DIR/eval)")
-    pb.set_defaults(func=_publish)
+    pb.add_argument("--force", action="store_true", help="overwrite even when DEST's parent holds an exported model")
+    pb.set_defaults(func=_guarded(_publish))
+
+
+def _guarded(handler):  # noqa: ANN001, ANN202 - wraps a subcommand handler
+    """Expected user errors (an existing run without --resume, a missing stage output or checkpoint) become one
+    line on stderr and exit status 1 instead of a traceback."""
+
+    def run(args: argparse.Namespace) -> int:
+        import sys
+
+        try:
+            return handler(args)
+        except (FileExistsError, FileNotFoundError, ValueError) as exc:
+            print(f"mavrl train: {exc}", file=sys.stderr)
+            return 1
+
+    return run
 
 
 def _common(c: argparse.ArgumentParser) -> None:
@@ -147,6 +164,6 @@ def _evaluate(args: argparse.Namespace) -> int:
 def _publish(args: argparse.Namespace) -> int:
     from mavrl_deploy.learning.pipeline import DEFAULT_PUBLISH_DIR, publish
 
-    for path in publish(args.run_dir, args.dest or DEFAULT_PUBLISH_DIR, args.checkpoint, args.eval_dir):
+    for path in publish(args.run_dir, args.dest or DEFAULT_PUBLISH_DIR, args.checkpoint, args.eval_dir, force=args.force):
         print(path)
     return 0

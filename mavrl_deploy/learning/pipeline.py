@@ -88,13 +88,18 @@ def run_all(run_dir: Path, cfg: TrainConfig, resume: bool, evaluate: bool = True
     return out
 
 
-def publish(run_dir: Path, dest: Path = DEFAULT_PUBLISH_DIR, src: Path | None = None, eval_dir: Path | None = None) -> list[Path]:
+def publish(run_dir: Path, dest: Path = DEFAULT_PUBLISH_DIR, src: Path | None = None, eval_dir: Path | None = None,
+            force: bool = False) -> list[Path]:
     """Copy the stage-5 checkpoint (fp32 weights + config.json; `src` for another one, e.g. a frozen snapshot) and the
     run's figures to dest, with the evaluation table from eval_dir (default RUN_DIR/eval); returns the files written."""
     from mavrl_deploy.learning.checkpoint import CHECKPOINT_FILES, load_checkpoint, save_checkpoint
 
     src = src or run_dir / "stage5_ppo" / "ckpt"
     eval_dir = eval_dir or run_dir / "eval"
+    if (dest.parent / "manifest.json").is_file() and not force:
+        raise FileExistsError(f"{dest.parent}/manifest.json: {dest.parent} holds an exported model whose manifest lists the "
+                              f"sha256 of {dest.name}/; publishing would break it. Pass --force and re-export "
+                              f"(`mavrl export --checkpoint {dest} --out ...`), or publish to another --dest")
     # Load (refuses a missing or inconsistent checkpoint before anything is overwritten) and save again, so the
     # published config.json has this version's standard fields (the depth spec record among them).
     vae, memory, actor, cfg = load_checkpoint(src)
