@@ -56,6 +56,7 @@ import numpy as np
 from mavrl_deploy.config import AirframeConfig, MpcConfig
 from mavrl_deploy.frames import rates_flu_to_frd, rates_frd_to_flu
 from mavrl_deploy.records import PolicyAction, RateThrustCommand
+from mavrl_deploy.thrust_curve import thrust_curve_coeffs
 
 log = logging.getLogger(__name__)
 
@@ -134,23 +135,6 @@ class ShapedReference:
 
 
 # --- thrust curve --------------------------------------------------------------------------------------
-
-
-def thrust_curve_coeffs(airframe: AirframeConfig) -> tuple[float, float]:
-    """(a, b) with thrust = weight * (a u + b u^2), the quadratic through hover_thrust -> weight and 1 -> T/W.
-
-    PX4 maps acceleration to normalised thrust through MPC_THR_HOVER and gives full thrust at u = 1; a
-    quadratic through the origin (PX4's THR_MDL_FAC shape) is the unique curve through both points.
-    Raises ValueError when the two numbers give a curve that falls somewhere on [0, 1].
-    """
-    h, ttw = airframe.hover_thrust, airframe.thrust_to_weight
-    b = (ttw * h - 1.0) / (h - h * h)
-    a = ttw - b
-    if a < 0.0 or a + 2.0 * b < 0.0:
-        raise ValueError(f"airframe: hover_thrust = {h} and thrust_to_weight = {ttw} give a thrust curve that is not "
-                         f"monotonic on [0, 1]; expected hover_thrust <= 1/sqrt(thrust_to_weight) "
-                         f"= {1.0 / math.sqrt(ttw):.3f} and hover_thrust * thrust_to_weight >= 1 - hover_thrust")
-    return a, b
 
 
 def thrust_norm_to_newton(airframe: AirframeConfig, u: float) -> float:

@@ -34,6 +34,7 @@ from numba import njit
 from mavrl_deploy.config import AirframeConfig
 from mavrl_deploy.frames import quat_from_yaw_enu, quat_to_matrix, rates_frd_to_flu
 from mavrl_deploy.records import RateThrustCommand
+from mavrl_deploy.thrust_curve import thrust_curve_coeffs
 
 GRAVITY_M_S2 = 9.80665
 # A 5-inch quad has ~220 mm motor-to-motor diagonals: arms of ~0.11 m (X layout).
@@ -93,22 +94,6 @@ class CrashReport:
         p = self.pos_enu_m
         return (f"crash into {self.what} at t={self.t_s:.2f} s, ENU ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m, "
                 f"speed {self.speed_m_s:.2f} m/s")
-
-
-def thrust_curve_coeffs(airframe: AirframeConfig) -> tuple[float, float]:
-    """(a, b) with thrust = weight * (a*u + b*u^2): the quadratic through hover_thrust -> weight and 1 -> T/W.
-
-    PX4 maps acceleration to normalised thrust through MPC_THR_HOVER and gives full thrust at u = 1, so both
-    points must hold; a quadratic (PX4's THR_MDL_FAC shape) through them and the origin is the unique model.
-    """
-    h, ttw = airframe.hover_thrust, airframe.thrust_to_weight
-    b = (ttw * h - 1.0) / (h - h * h)
-    a = ttw - b
-    if a < 0.0 or a + 2.0 * b < 0.0:
-        raise ValueError(f"airframe: hover_thrust = {h} and thrust_to_weight = {ttw} give a thrust curve that is not "
-                         f"monotonic on [0, 1]; expected hover_thrust <= 1/sqrt(thrust_to_weight) = {1 / math.sqrt(ttw):.3f} "
-                         f"and hover_thrust * thrust_to_weight >= 1 - hover_thrust")
-    return a, b
 
 
 def implied_thrust_curve_quadratic(airframe: AirframeConfig) -> float:
