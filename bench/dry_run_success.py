@@ -16,16 +16,25 @@ Figures (one name=value line each, also in bench/results/dry_run_success.json):
   MCAP logs), mpc_fallbacks=, overruns=.
 
 A dry run is real time (take-off, ~30 m at the policy's speed, landing): about 45 s a map, so the default
-20 maps take ~15 minutes; `--maps 2` is the short form.
+20 maps take ~15 minutes; `--maps 2` is the short form. On a machine too loaded for the sim to keep real time
+(camera frames dropped -> stale-depth brakes), `--lockstep` flies the same loop, model, camera, MPC and
+supervisor against the in-process lockstep sim (mavrl_deploy.dryrun.fly_lockstep over real UDP, the sim
+stepping while the loop sleeps): the deployment path without the two processes' scheduling, deterministic;
+time is virtual there, so the MPC's wall-clock solve deadline (mpc.solve_deadline_ms, whose misses on a loaded
+machine swap the MPC for its geometric fallback) is lifted to its maximum (a quiet machine solves in ~1-2 ms).
+Tick times are wall-clock in both; `tick_cpu_ms_p99=` is the ticks' own CPU time (thread_time), what a quiet
+machine's wall time approaches.
 
-    python bench/dry_run_success.py [--maps 20] [--model models/default] [--out runs/bench-dry-run]
+    python bench/dry_run_success.py [--maps 20] [--model models/default] [--out runs/bench-dry-run] [--lockstep]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -36,10 +45,13 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
 RESULTS = REPO_ROOT / "bench" / "results" / "dry_run_success.json"
+# --lockstep: the largest MPC solve deadline the config allows (MpcConfig.solve_deadline_ms's range).
+LOCKSTEP_MPC_DEADLINE_MS = 50.0
 
 
-def avoid_tick_ms(log_path: Path) -> list[float]:
-    """tick_ms of every /loop_timing message between takeoff_done and the end of the avoid phase."""
+def avoid_tick_ms(log_path: Path, field: str = "tick_ms") -> list[float]:
+    """`field` (tick_ms, or cpu_ms) of every /loop_timing message between takeoff_done and the end of the avoid
+    phase (the first transition out of it)."""
     from mavrl_deploy.flightlog import FlightLogReader
 
     with FlightLogReader(log_path) as reader:
@@ -47,8 +59,24 @@ def avoid_tick_ms(log_path: Path) -> list[float]:
         t0 = next((e["t_s"] for e in events if e["code"] == "takeoff_done"), None)
         if t0 is None:
             return []
-        t1 = next((e["t_s"] for e in events if e["from_phase"] == "avoid" and e["t_s"] >= t0), math.inf)
-        return [m.payload["tick_ms"] for m in reader.messages(["/loop_timing"]) if t0 < m.payload["t_s"] < t1]
+        t1 = next((e["t_s"] for e in events if e["from_phase"] == "avoid" and e["to_phase"] != "avoid"
+                   and e["t_s"] >= t0), math.inf)
+        return [m.payload[field] for m in reader.messages(["/loop_timing"])
+                if t0 < m.payload["t_s"] < t1 and m.payload.get(field) is not None]
+
+
+def fly_lockstep_map(cfg, world, out: Path, policy, mpc):
+    """One map in lockstep: (DryRunSummary, log path)."""
+    from mavrl_deploy.dryrun import fly_lockstep, plot_trajectory, summarize
+
+    out.mkdir(parents=True, exist_ok=True)
+    f = fly_lockstep(cfg, world, world.goal_enu_m, policy, mpc, out / "flight.mcap",
+                     max_sim_s=cfg.flight.mission_timeout_s + 60.0)
+    s = summarize(f.result, world, world.goal_enu_m, cfg.airframe.radius_m, crashed=f.sim.crash is not None)
+    plot_trajectory(world, f.result, world.goal_enu_m, out / "trajectory.png",
+                    title=f"lockstep, world seed {world.seed} (Poisson r = {world.poisson_radius_m:.1f} m): {s.outcome}")
+    (out / "summary.json").write_text(json.dumps({**s.as_dict(), "stats": f.result.stats}, indent=2, default=str))
+    return s, f.log_path
 
 
 def kinematic_success(checkpoint: Path, worlds: list, episodes: int) -> float:
@@ -79,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed-base", type=int, default=7000, help="map seeds are seed-base + i")
     ap.add_argument("--kin-episodes", type=int, default=5, help="kinematic-env episodes per map")
     ap.add_argument("--out", default="runs/bench-dry-run", help="per-map dry-run folders (logs, plots)")
+    ap.add_argument("--lockstep", action="store_true", help="fly against the in-process lockstep sim (see above)")
     args = ap.parse_args(argv)
     if args.maps < 1:
         print("dry_run_success: --maps must be >= 1", file=sys.stderr)
@@ -95,18 +124,25 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     checkpoint = Path(args.checkpoint) if args.checkpoint else model_dir / "torch"
     cfg = load_sim_config()
+    if args.lockstep:
+        cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_deadline_ms=LOCKSTEP_MPC_DEADLINE_MS))
     policy, mpc = load_policy_and_mpc(cfg, model_dir)
     lo, hi = args.radius
     worlds = [generate_world(args.seed_base + i, poisson_radius_m=lo + (hi - lo) * (i + 0.5) / args.maps)
               for i in range(args.maps)]
     out = Path(args.out)
     t_start = time.monotonic()
-    runs, ticks = [], []
+    runs, ticks, cpu = [], [], []
     for i, world in enumerate(worlds):
-        res = dry_run(cfg, world, out / f"map{i:02d}-seed{world.seed}", policy=policy, mpc=mpc, print_fn=lambda _l: None)
-        s = res.summary
+        folder = out / f"map{i:02d}-seed{world.seed}"
+        if args.lockstep:
+            s, log_path = fly_lockstep_map(cfg, world, folder, policy, mpc)
+        else:
+            res = dry_run(cfg, world, folder, policy=policy, mpc=mpc, print_fn=lambda _l: None)
+            s, log_path = res.summary, res.log_path
         runs.append({"seed": world.seed, "radius_m": world.poisson_radius_m, **s.as_dict()})
-        ticks += avoid_tick_ms(res.log_path)
+        ticks += avoid_tick_ms(log_path)
+        cpu += avoid_tick_ms(log_path, "cpu_ms")
         left = (time.monotonic() - t_start) / (i + 1) * (args.maps - i - 1)
         print(f"[{i + 1}/{args.maps}] seed {world.seed} r {world.poisson_radius_m:.2f} m: {s.outcome}, "
               f"{s.mean_speed_m_s:.2f} m/s, closest obstacle {s.min_clearance_m:.2f} m (about {left / 60:.0f} min left)",
@@ -127,13 +163,19 @@ def main(argv: list[str] | None = None) -> int:
         "dry_run_vs_kinematic_ratio": k / (kin * n) if math.isfinite(kin) and kin > 0 else math.nan,
         "tick_ms_p50": float(np.percentile(ticks, 50)) if ticks else math.nan,
         "tick_ms_p99": float(np.percentile(ticks, 99)) if ticks else math.nan,
+        "tick_cpu_ms_p50": float(np.percentile(cpu, 50)) if cpu else math.nan,
+        "tick_cpu_ms_p99": float(np.percentile(cpu, 99)) if cpu else math.nan,
+        "loop_starved_events": int(sum(sum(": loop_starved:" in e for e in r["events"]) for r in runs)),
         "mpc_fallbacks": int(sum(r["mpc_fallbacks"] for r in runs)),
         "overruns": int(sum(r["overruns"] for r in runs)),
     }
     for name, value in figures.items():
         print(f"{name}={value:.3f}" if isinstance(value, float) else f"{name}={value}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"figures": figures, "model": str(model_dir), "maps": n, "radius_m": [lo, hi],
+    results = RESULTS.with_name("dry_run_success_lockstep.json") if args.lockstep else RESULTS
+    results.write_text(json.dumps({"figures": figures, "model": str(model_dir), "maps": n, "radius_m": [lo, hi],
+                                   "mode": "lockstep" if args.lockstep else "two processes, real time",
+                                   "loadavg_1min": os.getloadavg()[0],
                                    "seed_base": args.seed_base, "kin_episodes_per_map": args.kin_episodes,
                                    "wall_s": time.monotonic() - t_start, "runs": runs}, indent=2, default=str))
     return 0

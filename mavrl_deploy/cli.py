@@ -13,10 +13,12 @@ COMMAND_MODULES = (
     "mavrl_deploy.commands.config_cmd",
     "mavrl_deploy.commands.train_cmd",
     "mavrl_deploy.commands.export_cmd",
+    "mavrl_deploy.commands.finetune_cmd",
     "mavrl_deploy.commands.sim_cmd",
     "mavrl_deploy.commands.log_cmd",
     "mavrl_deploy.commands.fly_cmd",
     "mavrl_deploy.commands.dryrun_cmd",
+    "mavrl_deploy.commands.bench_cmd",
     "mavrl_deploy.commands.calibrate_cmd",
     "mavrl_deploy.commands.service_cmd",
 )

@@ -146,6 +146,14 @@ class FlightConfig:
     takeoff_speed_m_s: float = spec(1.0, 0.2, 5.0, "climb speed during take-off")
     max_speed_m_s: float = spec(6.0, 0.5, 20.0, "hard horizontal speed limit")
     mission_timeout_s: float = spec(100.0, 5.0, 3600.0, "abort the avoidance phase after this")
+    # Loop starvation (flight.StarvationMonitor): rate setpoints need a live loop, position setpoints do not.
+    starve_window_s: float = spec(1.0, 0.1, 10.0, "sliding window in which deadline misses are counted")
+    starve_late_periods: float = spec(1.0, 0.0, 100.0, "a tick ending this many setpoint periods past its deadline is "
+                                      "a miss (a setpoint lost; a few ms of jitter is not)")
+    starve_overruns: int = spec(10, 1, 10000, "deadline misses within starve_window_s that mean the loop is starved")
+    starve_stall_s: float = spec(0.25, 0.02, 10.0, "one tick ending this far past its deadline means starved")
+    starve_recover_s: float = spec(2.0, 0.1, 60.0, "no deadline miss for this long -> the policy flies again")
+    starve_land_s: float = spec(10.0, 0.5, 600.0, "starved for longer than this -> land")
 
 
 @dataclass(frozen=True)
@@ -153,6 +161,8 @@ class SafetyConfig:
     """Failsafe thresholds (safety.py)."""
 
     depth_stale_s: float = spec(0.3, 0.05, 5.0, "no new depth for this long -> brake to hover")
+    depth_min_valid_fraction: float = spec(0.001, 0.0, 1.0, "in the avoid phase, a depth frame with fewer pixels "
+                                           "within the camera's depth_min_m..depth_max_m is unusable -> brake (0 = off)")
     telemetry_stale_s: float = spec(0.5, 0.05, 5.0, "no telemetry for this long -> hand over to autopilot")
     geofence_radius_m: float = spec(100.0, 1.0, 10000.0, "horizontal distance from home")
     geofence_max_alt_m: float = spec(20.0, 1.0, 500.0, "altitude above home")
@@ -325,6 +335,10 @@ def _build(cls: type, table: Any, where: str, prefix: str) -> Any:
         raise ConfigError(f"{where}: [{prefix.rstrip('.')}] must be a table, got {table!r}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
+    odd = [k for k in table if not isinstance(k, str)]
+    if odd:     # from_dict callers pass JSON-like dicts; TOML keys are always strings
+        raise ConfigError(f"{where}: [{prefix.rstrip('.')}] key {odd[0]!r} is not a string; expected one of "
+                          + ", ".join(prefix + k for k in fields))
     unknown = sorted(set(table) - set(fields))
     if unknown:
         key = prefix + unknown[0]
@@ -368,6 +382,8 @@ def load_config(path: str | Path, cls: type = DroneConfig) -> Any:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read config: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:     # TOML is UTF-8 by definition (toml.io 1.0 "Spec")
+        raise ConfigError(f"{path}: not UTF-8 text at byte {exc.start} ({exc.reason}); TOML files are UTF-8") from exc
     try:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

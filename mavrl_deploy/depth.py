@@ -338,6 +338,12 @@ def relevel_depth(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, q_enu_cam:
     virtual optical axis: exact up to half a pixel of resampling, with 0 (no data) where the virtual
     view leaves the source's field. Returns (depth_mm (H, W) uint16, q_enu_level (4,)); the virtual
     camera has the source's intrinsics. Feed the result to preprocess_depth as usual.
+
+    How (~1.5 ms for 848x480, so the depth worker can do it at the camera rate): the pixel mapping of a
+    rotation is the homography K R K^-1 (cv2.warpPerspective, nearest, 0 outside the source), and the new
+    depth of the point seen at source pixel (u, v) is its depth times the level axis' component of that
+    pixel's ray, a factor linear in the normalised (x, y): computed in the source frame, then warped along.
+    Valid for tilts below 90 deg minus half the vertical field (the level view stays in front of the camera).
     """
     d = np.asarray(depth_mm)
     if d.dtype != np.uint16 or d.shape != (intrinsics.height_px, intrinsics.width_px):
@@ -347,22 +353,16 @@ def relevel_depth(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, q_enu_cam:
     r_lvl = level_rotation(q_enu_cam)
     m_cam_lvl = r_cam.T @ r_lvl                     # level-frame vectors -> source camera frame
     h, w = d.shape
-    xs = (np.arange(w) - intrinsics.cx_px) / intrinsics.fx_px
-    ys = (np.arange(h) - intrinsics.cy_px) / intrinsics.fy_px
-    ray = m_cam_lvl[:, 0, None, None] * xs[None, None, :] + m_cam_lvl[:, 1, None, None] * ys[None, :, None] \
-        + m_cam_lvl[:, 2, None, None]
-    rz = ray[2]
-    ok = rz > 1e-9
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.rint(intrinsics.cx_px + intrinsics.fx_px * ray[0] / rz)
-        v = np.rint(intrinsics.cy_px + intrinsics.fy_px * ray[1] / rz)
-    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    ui = np.where(ok, u, 0).astype(np.int64)
-    vi = np.where(ok, v, 0).astype(np.int64)
-    z_src = d[vi, ui].astype(np.float64) * depth_scale_m
-    ok &= z_src > 0.0
-    # the measured point, at its own pixel centre, expressed along the level camera's optical axis
-    m_lvl_cam = m_cam_lvl.T
-    z_lvl = z_src * (m_lvl_cam[2, 0] * xs[ui] + m_lvl_cam[2, 1] * ys[vi] + m_lvl_cam[2, 2])
-    out = np.where(ok & (z_lvl > 0.0), np.rint(z_lvl / depth_scale_m), 0.0)
-    return np.clip(out, 0, 65535).astype(np.uint16), matrix_to_quat(r_lvl)
+    k = np.array([[intrinsics.fx_px, 0.0, intrinsics.cx_px], [0.0, intrinsics.fy_px, intrinsics.cy_px], [0.0, 0.0, 1.0]])
+    hom = k @ m_cam_lvl @ np.linalg.inv(k)          # level pixel -> source pixel (homogeneous)
+    xs = ((np.arange(w) - intrinsics.cx_px) / intrinsics.fx_px).astype(np.float32)
+    ys = ((np.arange(h) - intrinsics.cy_px) / intrinsics.fy_px).astype(np.float32)
+    m = m_cam_lvl.T[2]                              # the level optical axis in the source frame
+    factor = (np.float32(m[0]) * xs)[None, :] + (np.float32(m[1]) * ys + np.float32(m[2]))[:, None]
+    z = d.astype(np.float32)
+    z *= factor                                     # 0 stays 0 (no data); behind the level axis goes negative
+    out = cv2.warpPerspective(z, hom, (w, h), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    np.rint(out, out=out)
+    np.clip(out, 0.0, 65535.0, out=out)
+    return out.astype(np.uint16), matrix_to_quat(r_lvl)

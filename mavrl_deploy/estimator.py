@@ -18,7 +18,9 @@ moved onto that axis by the offset of the newest sample. Without boot stamps it 
 
 An EKF reset on the autopilot (ODOMETRY.reset_counter changes, or a position innovation beyond
 `reset_jump_m` that fails the chi-square gate) restarts the filter at the new measurement instead
-of smoothing across the jump.
+of smoothing across the jump. `pop_reset_jump()` then says how far the position jumped (the new measurement
+minus the old filter's prediction for its time): the autopilot's local frame moved by that much, so whatever
+the flight holds in that frame (goal, geofence origin, hold points) must move with it (safety.Supervisor).
 """
 
 from __future__ import annotations
@@ -103,6 +105,8 @@ class Estimator:
         self._reset_counter = -1
         self.updates = 0
         self.resets = 0                                     # restarts after an autopilot EKF reset or a jump
+        self._pre_reset: tuple[float, np.ndarray] | None = None   # (axis time, state) of the filter a reset ended
+        self._jump: np.ndarray | None = None                # position jump of the newest restart, until popped
         self.rejected_out_of_order = 0
 
     # -- model -------------------------------------------------------------------------------------
@@ -181,6 +185,11 @@ class Estimator:
             self._restart()                      # the autopilot rebooted: its clock started again
         if self._t is None:
             self._offset = t_s - axis
+            if self._pre_reset is not None:
+                t_old, x_old = self._pre_reset
+                self._pre_reset = None
+                if 0.0 <= axis - t_old < BOOT_RESET_S:      # not after a reboot (its clock started again)
+                    self._add_jump(pos - (self._f(axis - t_old) @ x_old)[0::self._n])
             self._start(axis, pos, vel)
             return True
         dt = axis - self._t
@@ -199,6 +208,7 @@ class Estimator:
         s = h @ kf.P @ h.T + r
         d2 = float(y @ np.linalg.solve(s, y))
         if d2 > GATE_CHI2_6DOF and np.linalg.norm(y[:3]) > self.cfg.reset_jump_m:
+            self._add_jump(y[:3])
             self._restart_at(t_s, pos, vel)
             return True
         kf.update(z, R=r, H=h)
@@ -254,6 +264,8 @@ class Estimator:
     def _restart(self) -> None:
         """The autopilot reset its estimator: forget the old frame; the next sample starts afresh."""
         self.resets += 1
+        if self._t is not None:
+            self._pre_reset = (self._t, self._kf.x.copy())
         self._t = None
         self._hist_t.clear()
         self._hist_x.clear()
@@ -266,6 +278,17 @@ class Estimator:
         cut = bisect.bisect_left(self._hist_t, t_s - self.cfg.history_s)
         if cut > 1:     # keep one entry older than the window so its start is still answerable
             del self._hist_t[:cut - 1], self._hist_x[:cut - 1], self._hist_p[:cut - 1]
+
+    def _add_jump(self, jump) -> None:
+        """Jumps add up until popped (a gated jump and the reset counter can both fire for one EKF reset)."""
+        j = np.array(jump, dtype=float)
+        self._jump = j if self._jump is None else self._jump + j
+
+    def pop_reset_jump(self) -> np.ndarray | None:
+        """The ENU position jump (m) of the newest restart (EKF reset counter or gated jump) since the last
+        call, or None: the new measurement minus what the old filter predicted for that time."""
+        jump, self._jump = self._jump, None
+        return jump
 
     # -- output ------------------------------------------------------------------------------------
 

@@ -29,22 +29,56 @@ of bursting to catch up), sends systemd READY / WATCHDOG / STATUS from inside th
 stops feeding the watchdog and systemd restarts it), turns `request_abort()` (SIGTERM) into a supervisor
 abort (land when flying), and releases the link, the camera and the log in `finally`. Tick time (policy +
 MPC + send, the whole tick) is measured with perf_counter and logged on /loop_timing.
+
+What is not control stays out of the tick (issue 8: tick p99 <= 5 ms): depth frames are preprocessed by a
+`sensors.worker.DepthWorker` thread as they arrive, re-levelled first when policy.gravity_align (with the
+telemetry attitude at exposure, `AttitudeHistory`); the policy step takes the newest prepared frame with its
+own exposure stamp, and the supervisor's depth age is that frame's (a worker that falls behind is stale
+depth, like a camera that stops), log records are encoded and written by the flight log's writer thread, the decoder's
+reconstructions run on that thread too, and `run()` shortens the interpreter's GIL switch interval
+(GIL_SWITCH_S) so those threads hand the GIL back within a fraction of a millisecond, freezes what start-up
+built out of the garbage collector's reach and runs the collector between ticks instead of inside them.
+
+Starvation (issue 12): rate setpoints are only safe from a live loop (PX4 keeps flying the last body rates
+until COM_OF_LOSS_T), so `StarvationMonitor` watches the deadline misses (flight.starve_*). Starved while
+the policy flies: the loop stops running the policy and the MPC and holds the vehicle on the autopilot's
+own position controller (brake, then hold where it stopped), which stays sane at any setpoint rate; a
+`loop_starved` event says why ("N overruns in X s, max Y ms"). Healthy again for starve_recover_s: a
+`loop_recovered` event, the LSTM memory and MPC warm start are reset, and the policy flies again. Starved
+for longer than starve_land_s: the loop asks the supervisor to land. If the log stops (disk full, I/O
+error) a `log_stopped` event goes to the journal and the supervisor's events; the flight goes on.
 """
 
 from __future__ import annotations
 
+import collections
+import gc
 import logging
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from mavrl_deploy.config import DroneConfig
+from mavrl_deploy.clock import MonotonicClock
+from mavrl_deploy.config import DroneConfig, FlightConfig
 from mavrl_deploy.estimator import Estimator, EstimatorNotReady
 from mavrl_deploy.observation import compute_x_t_from_world_velocity
 from mavrl_deploy.records import PolicyAction, RateThrustCommand
-from mavrl_deploy.safety import COMMANDING, TERMINAL, Action, Directive, Phase, Supervisor, SupervisorInputs, SupervisorOutput
+from mavrl_deploy.safety import (
+    COMMANDING,
+    TERMINAL,
+    Action,
+    Directive,
+    Phase,
+    Supervisor,
+    SupervisorEvent,
+    SupervisorInputs,
+    SupervisorOutput,
+    depth_frame_problem,
+)
+from mavrl_deploy.sensors.worker import AttitudeHistory, DepthWorker
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +100,9 @@ LINK_STATS_PERIOD_S = 1.0
 # Telemetry older than this (several LOCAL_POSITION_NED periods) makes the avoid phase brake on the
 # autopilot's position controller until the supervisor decides (telemetry_stale_s releases).
 TELEMETRY_LATE_S = 0.15
+# The MPC solver failing this many ticks in a row (its fallback flew them; deadline misses are the loop's load,
+# not the solver, and do not count) is reported to the supervisor, which brakes on position control.
+MPC_FAIL_TICKS = 50
 # Brake and hold altitudes stay this far above the geofence floor (safety.geofence_min_alt_m).
 FLOOR_MARGIN_M = 0.5
 # Position and attitude stream rate asked of the autopilot: the estimator needs several samples per
@@ -77,6 +114,72 @@ TRAJECTORY_PERIOD_S = 0.05
 SPEED_LIMIT_DECEL_M_S2 = 2.0
 # MAV_RESULT_TEMPORARILY_REJECTED
 _TEMPORARILY_REJECTED = 1
+# GIL switch interval while the loop runs (CPython's default is 5 ms): a background thread (depth worker, log
+# writer) running Python code then yields the GIL to the loop's thread within this long, not within 5 ms.
+GIL_SWITCH_S = 0.0005
+# Per-tick samples kept for the percentiles (a bounded memory over long flights and soak runs).
+MAX_SAMPLES = 200_000
+
+
+def _collect_garbage() -> None:
+    """CPython's automatic collection, run here (after a tick, before the loop sleeps) instead of at whatever
+    allocation crosses a threshold, which could be inside a tick: a young-generation pass measured 0.1-4 ms
+    (p50, gen 0 / gen 1) in a lockstep flight on this machine. Same thresholds and generations as automatic."""
+    t0, t1, t2 = gc.get_threshold()
+    c0, c1, c2 = gc.get_count()
+    if t0 and c0 >= t0:
+        gc.collect(2 if t2 and c2 >= t2 else (1 if t1 and c1 >= t1 else 0))
+
+
+class StarvationMonitor:
+    """Deadline misses -> starved / recovered, from (time, lateness) after every tick; pure (FlightConfig.starve_*).
+
+    A miss: a tick ending starve_late_periods setpoint periods or more past its deadline (a setpoint lost, not
+    jitter). Starved: starve_overruns misses within the last starve_window_s, or one tick ending starve_stall_s
+    or more past its deadline. Recovered: for starve_recover_s, fewer than half that many misses in every window and no
+    stall (hysteresis: a loaded machine's occasional late tick neither starts nor prolongs a starvation).
+    """
+
+    def __init__(self, cfg: FlightConfig) -> None:
+        self.cfg = cfg
+        self.miss_s = cfg.starve_late_periods / cfg.setpoint_rate_hz
+        self.starved = False
+        self.since_s = math.nan          # when the current starvation began
+        self.reason = ""
+        self.episodes = 0
+        self._misses: collections.deque[tuple[float, float]] = collections.deque()
+        self._healthy_since = math.nan
+
+    def record(self, now_s: float, late_s: float) -> str | None:
+        """Account one tick that ended late_s past its deadline (<= 0: on time); 'starved', 'recovered' or None."""
+        c = self.cfg
+        if late_s > 0.0 and late_s >= self.miss_s:
+            self._misses.append((now_s, late_s))
+        while self._misses and self._misses[0][0] < now_s - c.starve_window_s:
+            self._misses.popleft()
+        if not self.starved:
+            worst = max((late for _, late in self._misses), default=0.0)
+            if len(self._misses) >= c.starve_overruns or late_s >= c.starve_stall_s:
+                self.starved = True
+                self.since_s = now_s
+                self._healthy_since = math.nan
+                self.episodes += 1
+                self.reason = (f"loop starved: {len(self._misses)} overruns in {c.starve_window_s:g} s, "
+                               f"max {worst * 1e3:.0f} ms (limits {c.starve_overruns} overruns of "
+                               f"{self.miss_s * 1e3:.0f} ms or more, or one of {c.starve_stall_s * 1e3:.0f} ms)")
+                return "starved"
+            return None
+        if len(self._misses) * 2 >= c.starve_overruns or late_s >= c.starve_stall_s:
+            self._healthy_since = math.nan
+            return None
+        if math.isnan(self._healthy_since):
+            self._healthy_since = now_s
+        if now_s - self._healthy_since >= c.starve_recover_s:
+            self.starved = False
+            self.reason = (f"loop healthy again: under {c.starve_overruns / 2:g} overruns per {c.starve_window_s:g} s "
+                           f"for {c.starve_recover_s:g} s, after {now_s - self.since_s:.1f} s starved")
+            return "recovered"
+        return None
 
 
 @dataclass
@@ -88,10 +191,12 @@ class LoopStats:
     overrun_ms_max: float = 0.0
     overrun_ms_total: float = 0.0
     tick_errors: int = 0
-    tick_ms: list[float] = field(default_factory=list)
-    avoid_tick_ms: list[float] = field(default_factory=list)     # ticks of the avoid phase (policy + MPC path)
-    policy_ms: list[float] = field(default_factory=list)
-    mpc_ms: list[float] = field(default_factory=list)
+    tick_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MAX_SAMPLES))
+    avoid_tick_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MAX_SAMPLES))  # avoid phase
+    policy_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MAX_SAMPLES))
+    mpc_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MAX_SAMPLES))
+    # the tick's own CPU time (thread_time): wall minus this is time the OS gave to other threads and processes
+    avoid_tick_cpu_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MAX_SAMPLES))
     policy_steps: int = 0
     policy_failures: int = 0
     mpc_fallbacks: int = 0
@@ -99,10 +204,13 @@ class LoopStats:
     position_setpoints: int = 0
     depth_frames: int = 0
     watchdogs: int = 0
+    starvations: int = 0          # times the loop degraded to position control for starvation
+    starved_ticks: int = 0        # avoid-phase ticks flown on position setpoints because of it
+    log_dropped: int = 0          # log records the writer refused (queue full, closed, or stopped)
 
     @staticmethod
-    def percentile(values: list[float], q: float) -> float:
-        return float(np.percentile(values, q)) if values else math.nan
+    def percentile(values, q: float) -> float:
+        return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else math.nan
 
     def as_dict(self) -> dict:
         p = self.percentile
@@ -110,12 +218,15 @@ class LoopStats:
                 "overrun_ms_total": self.overrun_ms_total, "tick_errors": self.tick_errors,
                 "tick_ms_p50": p(self.tick_ms, 50), "tick_ms_p99": p(self.tick_ms, 99),
                 "avoid_tick_ms_p50": p(self.avoid_tick_ms, 50), "avoid_tick_ms_p99": p(self.avoid_tick_ms, 99),
+                "avoid_tick_cpu_ms_p50": p(self.avoid_tick_cpu_ms, 50),
+                "avoid_tick_cpu_ms_p99": p(self.avoid_tick_cpu_ms, 99),
                 "policy_ms_p50": p(self.policy_ms, 50), "policy_ms_p99": p(self.policy_ms, 99),
                 "mpc_ms_p50": p(self.mpc_ms, 50), "mpc_ms_p99": p(self.mpc_ms, 99),
                 "policy_steps": self.policy_steps, "policy_failures": self.policy_failures,
                 "mpc_fallbacks": self.mpc_fallbacks, "rate_setpoints": self.rate_setpoints,
                 "position_setpoints": self.position_setpoints, "depth_frames": self.depth_frames,
-                "watchdogs": self.watchdogs}
+                "watchdogs": self.watchdogs, "starvations": self.starvations, "starved_ticks": self.starved_ticks,
+                "log_dropped": self.log_dropped}
 
 
 @dataclass(frozen=True)
@@ -138,7 +249,9 @@ class FlightLoop:
     """The flight loop (see the module docstring). One thread calls tick()/run(); request_abort() from any."""
 
     def __init__(self, cfg: DroneConfig, link, depth_source, policy, mpc, log_writer, clock, goal_enu_m,
-                 notifier=None, auto_start: bool = True) -> None:
+                 notifier=None, auto_start: bool = True, depth_thread: bool | None = None) -> None:
+        """depth_thread: preprocess depth in a worker thread (default: when the clock is real time) or, False, in
+        this thread just before each tick (deterministic lockstep flights; still outside the tick's timing)."""
         goal = np.asarray(goal_enu_m, dtype=float).reshape(-1)
         if goal.shape != (3,) or not np.all(np.isfinite(goal)):
             raise ValueError(f"FlightLoop: goal_enu_m = {goal_enu_m!r}; expected three finite numbers (E, N, U) in metres")
@@ -156,10 +269,17 @@ class FlightLoop:
         self.estimator = Estimator(cfg.estimator)
         self.stats = LoopStats()
         self._depth_spec = policy.depth_spec
+        threaded = isinstance(clock, MonotonicClock) if depth_thread is None else bool(depth_thread)
+        # gravity_align: the worker re-levels each frame with the attitude at its exposure, from the telemetry
+        self._attitudes = AttitudeHistory() if cfg.policy.gravity_align else None
+        self._depth = DepthWorker(depth_source, self._depth_spec, threaded=threaded,
+                                  camera_rotation=self._camera_rotation if cfg.policy.gravity_align else None)
         self._frame = None
-        self._warm_intrinsics = None
         self._policy_ok = True
         self._mpc_ok = True
+        self._depth_problem: str | None = None
+        self._mpc_fail_streak = 0
+        self._mpc_problem: str | None = None
         self._action = PolicyAction(np.zeros(3), 0.0)
         self._next_policy_t = -math.inf
         self._command_error: str | None = None
@@ -182,6 +302,7 @@ class FlightLoop:
         # take-off ramp
         self._takeoff_t0: float | None = None
         self._takeoff_z0 = 0.0
+        self._takeoff_yaw: float | None = None
         # housekeeping
         self._last_watchdog = -math.inf
         self._last_status = -math.inf
@@ -195,6 +316,13 @@ class FlightLoop:
         self._closed = False
         self._ready_sent = False
         self.stall_s = 0.0     # fault injection (tests): the next tick sleeps this long first, once
+        self.delay_s = 0.0     # fault injection (tests): EVERY tick is held this long on the clock first (starvation)
+        self.starvation = StarvationMonitor(cfg.flight)
+        self._starve_hold: np.ndarray | None = None
+        self._starve_z: float | None = None
+        self._starve_yaw: float | None = None
+        self._starve_land_requested = False
+        self._log_failure_reported = False
 
     # -- control from outside ---------------------------------------------------------------------
 
@@ -213,11 +341,20 @@ class FlightLoop:
         if self.stall_s > 0.0:
             stall, self.stall_s = self.stall_s, 0.0
             time.sleep(stall)
+        if self.delay_s > 0.0:      # the loop's thread is busy elsewhere (lockstep: the sim runs on meanwhile)
+            self.clock.sleep_until(self.clock.now() + self.delay_s)
+        if self._depth.threaded:
+            self._depth.start()
+        else:
+            self._depth.sync()
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         now = self.clock.now()
         for tm in self.link.poll():
             self.estimator.update(tm)
             self.log.log_telemetry(tm)
+            if self._attitudes is not None:
+                self._attitudes.add(tm.att_t_s, tm.q_enu_flu)
             if tm.pos_valid and tm.pos_t_s != self._last_pos_t:
                 self._last_pos_t = tm.pos_t_s
                 if tm.pos_t_s - self._last_traj_t >= TRAJECTORY_PERIOD_S:
@@ -225,23 +362,42 @@ class FlightLoop:
                     self._traj_t.append(tm.pos_t_s)
                     self._traj_p.append(np.array(tm.pos_enu_m, dtype=float))
                     self._traj_v.append(np.array(tm.vel_enu_m_s, dtype=float))
+        # An EKF reset moved the autopilot's local frame: the goal and the held points move with it (safety.py).
+        frame_shift = self.estimator.pop_reset_jump()
+        if frame_shift is not None:
+            self.goal_enu_m = self.goal_enu_m + frame_shift
+            if self._land_hold is not None:
+                self._land_hold = self._land_hold + frame_shift
         tm = self.link.telemetry
         if tm is not None and not self._streams_requested:
             self.link.request_telemetry_streams(TELEMETRY_STREAM_HZ)
             self._streams_requested = True
-        frame = self.depth.latest()
+        frame = self._depth.latest()
         if frame is not None and frame is not self._frame:
             self._frame = frame
             self.stats.depth_frames += 1
             self.log.log_depth(frame)
-            if self.phase == Phase.PREFLIGHT and frame.intrinsics != self._warm_intrinsics:
-                self._warm_up_preprocessing(frame)
+            # On the ground, climbing and landing an empty view is normal (a camera a few cm above flat ground sees
+            # nothing in range): only the frame's format is checked there, its content while the policy flies (and
+            # brakes, to see it healthy again).
+            cam = self.cfg.camera
+            frac = self.cfg.safety.depth_min_valid_fraction if self.phase in (Phase.AVOID, Phase.BRAKE) else 0.0
+            problem = depth_frame_problem(frame, cam.depth_min_m, cam.depth_max_m, frac)
+            if problem is not None and self._depth_problem is None:     # once per bad spell, not per frame
+                log.warning("flight: depth unusable: %s", problem)
+            self._depth_problem = problem
+        if self.starvation.starved and not self._starve_land_requested and self._phase in COMMANDING \
+                and now - self.starvation.since_s > self.cfg.flight.starve_land_s:
+            self._starve_land_requested = True
+            self.supervisor.request_abort(f"loop starved for {now - self.starvation.since_s:.1f} s "
+                                          f"(limit {self.cfg.flight.starve_land_s:g} s)")
         if self._abort_reason is not None:
             self.supervisor.request_abort(self._abort_reason)
         command_error, self._command_error = self._command_error, None
         out = self.supervisor.step(SupervisorInputs(
-            now_s=now, telemetry=tm, depth_t_s=None if self._frame is None else self._frame.stamp_s,
-            policy_ok=self._policy_ok, mpc_ok=self._mpc_ok, command_error=command_error))
+            now_s=now, telemetry=tm, depth_t_s=self._depth_stamp(),
+            policy_ok=self._policy_ok, mpc_ok=self._mpc_ok, command_error=command_error,
+            depth_problem=self._depth_problem, frame_shift_enu_m=frame_shift, mpc_problem=self._mpc_problem))
         for ev in out.events:
             self.log.log_event(ev)
             (log.info if ev.code in ("preflight_ok", "armed", "takeoff_done", "goal_reached", "stopped", "hover_done",
@@ -249,28 +405,39 @@ class FlightLoop:
         if out.phase != self._phase:
             self._enter_phase(out.phase, now)
         self._execute(out.directive, now, tm)
+        if not self._log_failure_reported and getattr(self.log, "failure", None) is not None:
+            self._log_failure_reported = True
+            self._note(now, "log_stopped", f"flight log stopped: {self.log.failure}; the flight goes on without it",
+                       logging.ERROR)
         tick_ms = (time.perf_counter() - t0) * 1e3
+        cpu_ms = (time.thread_time() - c0) * 1e3
         self.stats.ticks += 1
         self.stats.tick_ms.append(tick_ms)
         if out.directive.action == Action.POLICY:
             self.stats.avoid_tick_ms.append(tick_ms)
-        self.log.log_loop_timing(now, tick_ms, overruns=self.stats.overruns)
+            self.stats.avoid_tick_cpu_ms.append(cpu_ms)
+        self.log.log_loop_timing(now, tick_ms, overruns=self.stats.overruns, cpu_ms=cpu_ms)
         if now - self._last_link_stats >= LINK_STATS_PERIOD_S:
             self._last_link_stats = now
             self.log.log_link_stats(now, self.link.stats.as_dict())
         self._notify(now)
         return out
 
-    def _warm_up_preprocessing(self, frame) -> None:
-        """Build depth.py's per-intrinsics resampling plan on the ground (the first call costs about twice a
-        later one), so the first avoid tick does not pay for it."""
-        from mavrl_deploy.depth import preprocess_depth
+    def _depth_stamp(self) -> float | None:
+        """Exposure time of the newest depth the policy can fly on (preprocessed by the worker): a camera that
+        stops, or a worker that falls behind (starved of CPU, waiting for the attitude), is stale depth alike."""
+        prepared = self._depth.prepared()
+        return None if prepared is None else prepared.frame.stamp_s
 
-        self._warm_intrinsics = frame.intrinsics
-        try:
-            preprocess_depth(frame.depth_mm, frame.intrinsics, spec=self._depth_spec)
-        except ValueError as exc:
-            log.warning("flight: depth frame %d unusable: %s", frame.seq, exc)
+    def _camera_rotation(self, t_s: float, wait: bool):
+        """q_enu_cam of the camera's optical frame at t_s from the telemetry attitudes (the depth worker's thread)."""
+        from mavrl_deploy.depth import camera_pose
+
+        q_body = self._attitudes.at(t_s, wait)
+        if q_body is None:
+            return None
+        cam = self.cfg.camera
+        return camera_pose(np.zeros(3), q_body, cam.position_body_m, cam.rpy_body_deg)[1]
 
     def _enter_phase(self, phase: Phase, now: float) -> None:
         prev, self._phase = self._phase, phase
@@ -294,6 +461,44 @@ class FlightLoop:
             self.notifier.status(self._status_text(now))
             self._last_status = now
         log.info("flight: %s -> %s", prev.value, phase.value)
+
+    def _note(self, now: float, code: str, reason: str, level: int = logging.WARNING) -> None:
+        """A loop event in the supervisor's journal (a note: same phase before and after), the log and the journal."""
+        ev = SupervisorEvent(now, self.supervisor.phase, self.supervisor.phase, code, reason)
+        self.supervisor.events.append(ev)
+        self.log.log_event(ev)
+        log.log(level, "%s", ev)
+
+    def _on_starvation(self, change: str, now: float) -> None:
+        if change == "starved":
+            self.stats.starvations += 1
+            self._starve_hold = self._starve_z = None
+            self._note(now, "loop_starved", f"{self.starvation.reason}; holding on the autopilot's position control")
+        else:
+            self._note(now, "loop_recovered", f"{self.starvation.reason}; the policy flies again", logging.INFO)
+            if self.phase == Phase.AVOID:      # the memory and the warm start are stale: start over as a new episode
+                self.policy.reset()
+                self.mpc.reset()
+                self._action = PolicyAction(np.zeros(3), 0.0)
+                self._next_policy_t = now
+
+    def _starved_hold(self, now: float, est, tm) -> None:
+        """Starved in the avoid phase: brake on the autopilot's position controller, then hold where it stopped."""
+        self.stats.starved_ticks += 1
+        src = est if est is not None else tm
+        if src is None:
+            self._send_position(now, None, np.zeros(3), None)
+            return
+        if self._starve_hold is None:
+            if self._starve_z is None:
+                self._starve_z = self._above_floor(float(src.pos_enu_m[2]))
+                self._starve_yaw = float(src.yaw_enu_rad)
+            if float(np.hypot(src.vel_enu_m_s[0], src.vel_enu_m_s[1])) >= self.cfg.safety.brake_speed_m_s:
+                vz = float(np.clip(1.0 * (self._starve_z - float(src.pos_enu_m[2])), -1.0, 1.0))
+                self._send_position(now, None, np.array([0.0, 0.0, vz]), self._starve_yaw)
+                return
+            self._starve_hold = np.array([src.pos_enu_m[0], src.pos_enu_m[1], self._starve_z], dtype=float)
+        self._send_position(now, self._starve_hold, np.zeros(3), self._starve_yaw)
 
     # -- directives -------------------------------------------------------------------------------
 
@@ -367,10 +572,20 @@ class FlightLoop:
         if self._takeoff_t0 is None:
             self._takeoff_t0 = now
             self._takeoff_z0 = float(tm.pos_enu_m[2])
+            self._takeoff_yaw = self._goal_bearing(target, d.target_yaw_enu_rad)
         speed = self.cfg.flight.takeoff_speed_m_s
         z = min(float(target[2]), self._takeoff_z0 + speed * (now - self._takeoff_t0))
         vz = speed if z < target[2] else 0.0
-        self._send_position(now, np.array([target[0], target[1], z]), np.array([0.0, 0.0, vz]), d.target_yaw_enu_rad)
+        self._send_position(now, np.array([target[0], target[1], z]), np.array([0.0, 0.0, vz]), self._takeoff_yaw)
+
+    def _goal_bearing(self, from_enu_m: np.ndarray, default_yaw: float | None) -> float | None:
+        """Yaw facing the goal from a point: the policy was trained starting within +-45 deg of the goal's bearing
+        (sim_bridge/env.py start_yaw_jitter_rad), so the take-off turns the vehicle towards it (PX4 yaws at its own
+        rate while climbing); the supervisor's yaw when the goal is (nearly) overhead."""
+        dx, dy = float(self.goal_enu_m[0] - from_enu_m[0]), float(self.goal_enu_m[1] - from_enu_m[1])
+        if math.hypot(dx, dy) < 2.0 * self.cfg.flight.goal_tolerance_m:
+            return default_yaw
+        return math.atan2(dy, dx)
 
     def _do_land(self, now: float, tm) -> None:
         from mavrl_deploy.mavlink_link import mavlink
@@ -406,29 +621,25 @@ class FlightLoop:
             self._policy_step(now)
 
     def _policy_step(self, now: float) -> None:
-        from mavrl_deploy.depth import camera_pose, preprocess_depth, relevel_depth
         from mavrl_deploy.policy import NonFiniteOutputError, PolicyInputError
 
         period = self.cfg.flight.policy_period_s
         self._next_policy_t = now + period if now - self._next_policy_t > period else self._next_policy_t + period
-        frame = self._frame
-        if frame is None:
+        prepared = self._depth.prepared()        # preprocessed (and re-levelled) by the depth worker on arrival
+        if prepared is None:
             return
+        frame = prepared.frame
         t0 = time.perf_counter()
         try:
             est = self.estimator.state_at(frame.stamp_s)
         except EstimatorNotReady:
             return
-        depth_mm = frame.depth_mm
-        try:
-            if self.cfg.policy.gravity_align:
-                cam = self.cfg.camera
-                _, q_cam = camera_pose(est.pos_enu_m, est.q_enu_flu, cam.position_body_m, cam.rpy_body_deg)
-                depth_mm, _ = relevel_depth(depth_mm, frame.intrinsics, q_cam)
-            image = preprocess_depth(depth_mm, frame.intrinsics, spec=self._depth_spec)
-        except ValueError as exc:     # a frame of the wrong size or type: the camera is broken, not the loop
-            log.warning("flight: depth frame %d unusable: %s", frame.seq, exc)
-            self._policy_ok = False
+        image, error = prepared.image_u8, prepared.error
+        if error is not None:           # a frame of the wrong size or type: the camera is broken, not the loop
+            log.warning("flight: depth frame %d unusable: %s", frame.seq, error)
+            self._depth_problem = error
+            return
+        if self._depth_problem is not None:     # the newest frame is garbage (safety.depth_frame_problem): no step
             return
         x_t = compute_x_t_from_world_velocity(est.pos_enu_m, est.vel_enu_m_s, est.yaw_enu_rad, self.goal_enu_m)
         try:
@@ -447,14 +658,15 @@ class FlightLoop:
         if self.cfg.logging.depth_rate_hz > 0:
             self.log.log_network_input(frame.stamp_s, image)
         if self.cfg.logging.recon_rate_hz > 0 and self.policy.has_decoder:
-            try:
-                r = self.policy.reconstruct(step.z_t)
-                self.log.log_reconstruction(frame.stamp_s, np.stack([r.past_u8, r.current_u8, r.future_u8]))
-            except Exception as exc:  # a decoder problem must not touch control: it is a log-only output
-                log.warning("flight: reconstruction failed: %s", exc)
+            # log-only: decoded on the log writer's thread when one is due (a decoder error is counted there)
+            self.log.log_reconstruction(frame.stamp_s, lambda z=np.array(step.z_t, dtype=np.float32): self._decode(z))
         self.log.log_state(est)
         self.log.log_observation(frame.stamp_s, x_t)
         self.log.log_action(frame.stamp_s, step.action, step.action_raw)
+
+    def _decode(self, z_t: np.ndarray) -> np.ndarray:
+        r = self.policy.reconstruct(z_t)
+        return np.stack([r.past_u8, r.current_u8, r.future_u8])
 
     def _limited_action(self, est) -> PolicyAction:
         """The policy's action with the hard horizontal speed limit (flight.max_speed_m_s) enforced."""
@@ -474,6 +686,13 @@ class FlightLoop:
     def _do_policy(self, d: Directive, now: float, tm) -> None:
         from mavrl_deploy.mpc import MpcState
 
+        if self.starvation.starved:
+            try:
+                est = self.estimator.state_at(now)
+            except EstimatorNotReady:
+                est = None
+            self._starved_hold(now, est, tm)
+            return
         if now >= self._next_policy_t:
             self._policy_step(now)
         try:
@@ -500,6 +719,9 @@ class FlightLoop:
         self.stats.mpc_ms.append((time.perf_counter() - t0) * 1e3)
         self.stats.rate_setpoints += int(sent)
         self.stats.mpc_fallbacks += int(res.used_fallback)
+        self._mpc_fail_streak = self._mpc_fail_streak + 1 if res.used_fallback and res.reason != "deadline" else 0
+        if self._mpc_fail_streak >= MPC_FAIL_TICKS and self._mpc_problem is None:
+            self._mpc_problem = f"the MPC solver failed {self._mpc_fail_streak} ticks in a row (last: {res.reason})"
         self.log.log_mpc_result(now, res)
         self.log.log_setpoint(cmd, sent=sent)
 
@@ -534,6 +756,11 @@ class FlightLoop:
         """Tick at the setpoint rate until a terminal phase (DONE, RELEASED, ABORTED); always closes."""
         t_start = self.clock.now()
         deadline = t_start
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch, GIL_SWITCH_S))
+        gc_was_enabled = gc.isenabled()
+        gc.freeze()          # what start-up built (models, MPC, imports) is never garbage: keep collections off it
+        gc.disable()         # and collect in the slack between ticks instead of inside one (_collect_garbage)
         try:
             while True:
                 try:
@@ -562,8 +789,17 @@ class FlightLoop:
                     self.stats.overrun_ms_total += late * 1e3
                     if late > RESYNC_PERIODS * self.period_s:
                         deadline = now
+                if self._phase in COMMANDING or self.starvation.starved:   # on the ground a slow tick harms nothing
+                    change = self.starvation.record(now, late)
+                    if change is not None:
+                        self._on_starvation(change, now)
+                _collect_garbage()
                 self.clock.sleep_until(deadline)
         finally:
+            sys.setswitchinterval(switch)
+            if gc_was_enabled:
+                gc.enable()
+            gc.unfreeze()
             self.close()
         return self.result()
 
@@ -583,12 +819,13 @@ class FlightLoop:
         self._closed = True
         if self.notifier is not None and self.notifier.enabled:
             self.notifier.stopping()
-        for what, fn in (("depth source", self.depth.close), ("MAVLink link", self.link.close)):
+        for what, fn in (("depth source", self._depth.close), ("MAVLink link", self.link.close)):
             try:
                 fn()
             except Exception as exc:  # release everything even if one part fails
                 log.warning("flight: closing the %s failed: %s", what, exc)
         try:
+            self.stats.log_dropped = int(self.log.stats().dropped) if hasattr(self.log, "stats") else 0
             self.log.log_text(self.clock.now(), f"flight ended in {self.supervisor.phase.value}; "
                               + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
                                           for k, v in self.stats.as_dict().items()))

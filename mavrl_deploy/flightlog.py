@@ -68,6 +68,10 @@ LOG_INFO, LOG_WARNING, LOG_ERROR = 2, 3, 4
 MAX_CHUNK_BYTES = 1 << 30
 # Give the writer thread this long to drain and finish the file on close().
 CLOSE_TIMEOUT_S = 10.0
+# Queue budget of a deferred reconstruction (three 256x256 mono8 images, base64).
+RECON_QUEUE_BYTES = 3 * 256 * 256 * 2
+# Image bytes base64-encoded per call on the writer thread (a multiple of 3, so the slices concatenate).
+B64_SLICE_BYTES = 3 * 16384
 
 
 class FlightLogError(RuntimeError):
@@ -176,13 +180,31 @@ def _name(value) -> str:
     return str(getattr(value, "name", value))
 
 
-def _raw_image(stamp_s: float, img: np.ndarray, encoding: str, seq: int = 0) -> dict:
+def _b64_sliced(data: bytes) -> bytes:
+    """base64 of data, B64_SLICE_BYTES at a time: binascii holds the GIL for a whole call (~2 ms for a 848x480
+    z16 frame on this machine), so slicing lets the flight loop's thread take it back between slices."""
+    if len(data) <= B64_SLICE_BYTES:
+        return base64.b64encode(data)
+    view = memoryview(data)
+    return b"".join([base64.b64encode(view[i:i + B64_SLICE_BYTES]) for i in range(0, len(data), B64_SLICE_BYTES)])
+
+
+def _raw_image(stamp_s: float, img: np.ndarray, encoding: str, seq: int = 0) -> bytes:
+    """A foxglove.RawImage message as JSON bytes, assembled by hand around the base64 data: json.dumps would scan
+    the megabyte string for characters to escape while holding the GIL (~13 ms a D435i frame), and the base64
+    alphabet has none."""
     img = np.ascontiguousarray(img)
     h, w = img.shape[:2]
     data = img.astype("<u2", copy=False).tobytes() if encoding == "16UC1" else img.astype(np.uint8, copy=False).tobytes()
-    return {"timestamp": _stamp(stamp_s), "frame_id": DEPTH_FRAME_ID, "width": int(w), "height": int(h),
-            "encoding": encoding, "step": int(len(data) // h), "data": base64.b64encode(data).decode("ascii"),
-            "seq": int(seq), "stamp_s": _f(stamp_s)}
+    head = {"timestamp": _stamp(stamp_s), "frame_id": DEPTH_FRAME_ID, "width": int(w), "height": int(h),
+            "encoding": encoding, "step": int(len(data) // h), "seq": int(seq), "stamp_s": _f(stamp_s)}
+    text = json.dumps(head, separators=(",", ":"), allow_nan=False).encode()
+    return b"".join([text[:-1], b',"data":"', _b64_sliced(data), b'"}'])
+
+
+def _tiled(images_u8) -> np.ndarray:
+    imgs = np.asarray(images_u8)
+    return imgs if imgs.ndim == 2 else np.concatenate(list(imgs), axis=1)
 
 
 def _pose(stamp_s: float, pos, q_wxyz) -> dict:
@@ -371,14 +393,19 @@ class FlightLogWriter:
                          int(image_u8.nbytes * 1.4))
 
     @_never_raises
-    def log_reconstruction(self, stamp_s: float, images_u8: np.ndarray) -> bool:
-        """Decoder outputs (k, H, W) or (H, W), tiled left to right, at most recon_rate_hz."""
+    def log_reconstruction(self, stamp_s: float, images_u8: np.ndarray | Callable[[], np.ndarray]) -> bool:
+        """Decoder outputs (k, H, W) or (H, W), tiled left to right, at most recon_rate_hz.
+
+        images_u8 may be a callable that returns them: it runs on the writer thread, and only when a
+        reconstruction is due, so the decoder (~10 ms on this machine) costs the flight loop nothing."""
         rate = self.cfg.recon_rate_hz
         if rate <= 0 or stamp_s - self._last_recon_stamp < 1.0 / rate - 1e-3:
             return False
         self._last_recon_stamp = stamp_s
-        imgs = np.asarray(images_u8)
-        tiled = imgs if imgs.ndim == 2 else np.concatenate(list(imgs), axis=1)
+        if callable(images_u8):
+            return self._put("/reconstruction", stamp_s, lambda f: _raw_image(stamp_s, _tiled(f()), "mono8"), images_u8,
+                             RECON_QUEUE_BYTES)
+        tiled = _tiled(images_u8)
         return self._put("/reconstruction", stamp_s, lambda a: _raw_image(stamp_s, a, "mono8"), tiled,
                          int(tiled.nbytes * 1.4))
 
@@ -547,7 +574,8 @@ class FlightLogWriter:
                 self._counts["encode_errors"] += 1
             return
         try:
-            data = json.dumps(encode(obj), separators=(",", ":"), allow_nan=False).encode()
+            out = encode(obj)      # a dict, or JSON bytes already (images: see _raw_image)
+            data = out if isinstance(out, bytes) else json.dumps(out, separators=(",", ":"), allow_nan=False).encode()
         except Exception:  # a malformed record is dropped, logging goes on
             self._counts["encode_errors"] += 1
             return

@@ -13,8 +13,15 @@ Failsafes, checked every step in this order (the first that fires wins):
 | battery_low_hold_s                            |                                                      |
 | geofence breach (radius, max alt; min alt     | BRAKE, then LAND once stopped                        |
 | while avoiding)                               |                                                      |
-| non-finite MPC output                         | BRAKE with the autopilot's position control          |
+| non-finite MPC output, or the MPC solver      | BRAKE with the autopilot's position control, LAND    |
+| failing tick after tick (`mpc_problem`)       | after brake_timeout_s                                |
+| depth frame unusable (avoid): not uint16 z16  | BRAKE; resume after brake_recover_s of good frames,  |
+| of its intrinsics' size, or fewer than        | LAND after brake_timeout_s (and no take-off: a       |
+| depth_min_valid_fraction pixels in range      | preflight check)                                     |
 | non-finite policy output (avoid)              | BRAKE                                                |
+| the autopilot's local frame jumped (an EKF    | everything held in that frame (goal, fence origin,   |
+| reset: `frame_shift_enu_m`)                   | hold points) moves with it; BRAKE in avoid/take-off, |
+|                                               | resume after brake_recover_s                         |
 | depth older than depth_stale_s (avoid)        | BRAKE; resume after brake_recover_s of health,       |
 |                                               | LAND after brake_timeout_s                           |
 
@@ -110,6 +117,10 @@ class SupervisorInputs:
     policy_ok: bool = True
     mpc_ok: bool = True
     command_error: str | None = None
+    depth_problem: str | None = None     # why the newest depth frame cannot be flown on (depth_frame_problem)
+    frame_shift_enu_m: np.ndarray | None = None   # the autopilot's local frame moved by this since the last step
+    mpc_problem: str | None = None        # the MPC solver keeps failing (the flight loop flew its fallback so far)
+    #                                               (an EKF reset: estimator.Estimator.pop_reset_jump)
 
 
 @dataclass(frozen=True)
@@ -154,6 +165,48 @@ def _frozen(values) -> np.ndarray:
     return a
 
 
+# --- depth frames -----------------------------------------------------------------------------------
+
+# The valid-pixel count looks at every DEPTH_SAMPLE_STRIDE-th row and column (848x480 -> 25k pixels, ~30 us).
+DEPTH_SAMPLE_STRIDE = 4
+
+
+def depth_frame_problem(frame, depth_min_m: float, depth_max_m: float, min_valid_fraction: float) -> str | None:
+    """Why a DepthFrame cannot be flown on, or None if it can.
+
+    Unusable: depth_mm not a uint16 z16 image (a float stream, NaN or not), not of its intrinsics' size, or
+    fewer than min_valid_fraction of its (sampled) pixels hold a depth within [depth_min_m, depth_max_m].
+    Why the last: the network reads "no data" as far (depth.py's invalid = "far"), so a camera that returns
+    all zeros (unplugged emitter, blinded, firmware fault) or only out-of-range values (a covered lens) would
+    look like open space; a working D435i near the ground always sees some ground within range.
+    """
+    d = getattr(frame, "depth_mm", None)
+    seq = getattr(frame, "seq", "?")
+    if not isinstance(d, np.ndarray):
+        return f"frame {seq}: depth_mm is a {type(d).__name__}, not an image"
+    if d.dtype != np.uint16:
+        bad = ""
+        if d.dtype.kind in "fc":
+            n = int(np.count_nonzero(~np.isfinite(d)))
+            bad = f" with {n} non-finite pixels" if n else ""
+        return f"frame {seq}: depth is {d.dtype}{bad}; expected uint16 z16 millimetres (0 = no data)"
+    intr = frame.intrinsics
+    want = (intr.height_px, intr.width_px)
+    if d.shape != want:
+        return f"frame {seq}: depth image {d.shape}; expected {want} from its intrinsics"
+    if min_valid_fraction <= 0.0:
+        return None
+    sample = d[::DEPTH_SAMPLE_STRIDE, ::DEPTH_SAMPLE_STRIDE]
+    lo = max(1, int(math.ceil(depth_min_m * 1000.0)))
+    hi = int(math.floor(depth_max_m * 1000.0))
+    valid = np.count_nonzero((sample >= lo) & (sample <= hi)) / sample.size
+    if valid < min_valid_fraction:
+        zeros = np.count_nonzero(sample == 0) / sample.size
+        return (f"frame {seq}: {valid:.1%} of pixels hold a depth in [{depth_min_m}, {depth_max_m}] m "
+                f"(limit {min_valid_fraction:.1%}; {zeros:.0%} no data): the camera sees nothing usable")
+    return None
+
+
 # --- preflight --------------------------------------------------------------------------------------
 
 
@@ -191,6 +244,8 @@ def preflight_checks(inp: SupervisorInputs, safety: SafetyConfig, flight: Flight
     depth_age = math.inf if inp.depth_t_s is None else now - inp.depth_t_s
     add("depth", depth_age <= safety.depth_stale_s, f"newest depth frame {depth_age:.2f} s old "
         f"(limit {safety.depth_stale_s} s)")
+    add("depth_valid", inp.depth_problem is None, "depth frame usable" if inp.depth_problem is None
+        else inp.depth_problem)
     add("policy", inp.policy_ok, "policy output finite" if inp.policy_ok else "policy output not finite")
     add("mpc", inp.mpc_ok, "MPC output finite" if inp.mpc_ok else "MPC output not finite")
     add("mission_altitude", safety.geofence_min_alt_m <= flight.mission_altitude_m <= safety.geofence_max_alt_m,
@@ -240,6 +295,7 @@ class Supervisor:
         self._brake_entry: np.ndarray | None = None
         self._brake_stopped_at: np.ndarray | None = None
         self._brake_clear_since: float | None = None
+        self._frame_reset: str | None = None
 
     # -- commands from outside ---------------------------------------------------------------------
 
@@ -262,6 +318,7 @@ class Supervisor:
         self._step_events = []
         self._now = float(inp.now_s)
         try:
+            self._shift_frame(inp.frame_shift_enu_m)
             if self.phase == Phase.PREFLIGHT:
                 self._step_preflight(inp)
             elif self.phase == Phase.ARM:
@@ -367,7 +424,14 @@ class Supervisor:
         if breach and not (self.phase == Phase.BRAKE and self._brake_then_land):
             self._enter_brake(tm, "geofence", f"geofence: {breach}; braking, then landing", then_land=True)
             return
-        # 5-6. faults of the networks and the camera.
+        # 5. the autopilot's estimator reset its frame: the state we fly on just restarted; stop, then resume.
+        reset, self._frame_reset = self._frame_reset, None
+        if reset is not None:
+            if self.phase in (Phase.AVOID, Phase.TAKEOFF):
+                self._enter_brake(tm, "estimator_reset", f"{reset}; braking until the estimate settles", then_land=False)
+                return
+            self._event(self.phase, "estimator_reset", reset)
+        # 6-7. faults of the networks and the camera.
         if self.phase in (Phase.AVOID, Phase.TAKEOFF):
             faults = self._faults(inp, self.phase)
             if faults:
@@ -433,12 +497,36 @@ class Supervisor:
 
     # -- helpers -----------------------------------------------------------------------------------
 
+    def _shift_frame(self, shift) -> None:
+        """Move every point held in the autopilot's local frame by `shift` (ENU m): after an EKF reset the same
+        place has new coordinates, and a goal or hold point left in the old ones would be flown to."""
+        if shift is None:
+            return
+        d = np.asarray(shift, dtype=float).reshape(-1)
+        if d.shape != (3,) or not np.all(np.isfinite(d)):
+            return
+        self.goal_enu_m = _frozen(self.goal_enu_m + d)
+        for name in ("_origin", "_takeoff_target", "_hold_pos", "_brake_entry", "_brake_stopped_at"):
+            p = getattr(self, name)
+            if p is not None:
+                setattr(self, name, _frozen(p + d))
+        self._frame_reset = (f"the autopilot's position estimate jumped by {np.round(d, 2).tolist()} m "
+                             f"({float(np.linalg.norm(d)):.2f} m, an EKF reset); goal, fence origin and hold points "
+                             "moved with it")
+        if self.phase in (Phase.PREFLIGHT, Phase.ARM, Phase.LAND) or self.phase in TERMINAL:
+            self._event(self.phase, "estimator_reset", self._frame_reset)
+            self._frame_reset = None
+
     def _faults(self, inp: SupervisorInputs, phase: Phase) -> list[tuple[str, str]]:
         """What stops `phase` (AVOID or TAKEOFF) from continuing, most severe first."""
         out = []
         if not inp.mpc_ok:
             out.append(("nonfinite_mpc", "the MPC output is not finite; braking with the autopilot's position control"))
+        if inp.mpc_problem is not None:
+            out.append(("mpc_failing", f"{inp.mpc_problem}; braking with the autopilot's position control"))
         if phase == Phase.AVOID:
+            if inp.depth_problem is not None:
+                out.append(("depth_invalid", f"the depth frame is unusable ({inp.depth_problem}); braking"))
             if not inp.policy_ok:
                 out.append(("nonfinite_policy", "the policy output is not finite; braking"))
             depth_age = math.inf if inp.depth_t_s is None else self._now - inp.depth_t_s
@@ -486,7 +574,7 @@ class Supervisor:
         return None
 
     def _directive(self, inp: SupervisorInputs) -> Directive:
-        pc = not inp.mpc_ok
+        pc = not inp.mpc_ok or inp.mpc_problem is not None
         ph = self.phase
         if ph == Phase.ARM:
             return Directive(Action.ARM)

@@ -163,3 +163,171 @@ def test_relevel_turns_a_pitched_frame_into_the_level_one():
     level_pos, q0 = camera_pose(p, quat_from_yaw_enu(0.7), (0, 0, 0), (0, 0, 0))
     frame = render_depth_mm(w, k, level_pos, q0, 0.2, 10.0)
     np.testing.assert_array_equal(relevel_depth(frame, k, q0)[0], frame)
+
+
+# --- the depth worker (sensors/worker.py) -------------------------------------------------------
+
+
+class ListSource:
+    """A DepthSource over a list of frames: `advance()` makes the next one the newest (a camera delivering it)."""
+
+    def __init__(self, frames) -> None:
+        self.frames = frames
+        self.i = -1
+        self.closed = False
+        self.fail = False
+
+    def advance(self) -> None:
+        self.i += 1
+
+    def latest(self):
+        if self.fail:
+            raise OSError("USB device disconnected")
+        return self.frames[self.i] if self.i >= 0 else None
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def _frames(n: int, k=D435I_848X480):
+    from mavrl_deploy.records import DepthFrame
+
+    rng = np.random.default_rng(3)
+    return [DepthFrame(rng.integers(0, 12000, (k.height_px, k.width_px), dtype=np.uint16), 0.1 * i, i, k)
+            for i in range(n)]
+
+
+def test_depth_worker_prepares_each_new_frame_with_its_own_stamp():
+    import time
+
+    from mavrl_deploy.records import DepthFrame
+    from mavrl_deploy.sensors.worker import DepthWorker
+
+    frames = _frames(3)
+    src = ListSource(frames + [DepthFrame(np.zeros((10, 10), np.uint16), 0.3, 3, D435I_848X480)])
+    w = DepthWorker(src, DEFAULT_SPEC, threaded=True, poll_s=0.001).start()
+    try:
+        assert w.latest() is None and w.prepared() is None
+        for i in range(3):
+            src.advance()
+            deadline = time.monotonic() + 5.0
+            while (w.prepared() is None or w.prepared().frame is not frames[i]) and time.monotonic() < deadline:
+                time.sleep(0.002)
+            p = w.prepared()
+            assert p.frame is frames[i] and w.latest() is frames[i] and p.error is None and p.prep_ms > 0
+            assert np.array_equal(p.image_u8, preprocess_depth(frames[i].depth_mm, frames[i].intrinsics))
+        src.advance()                        # a frame of the wrong size: an error on the frame, the thread goes on
+        deadline = time.monotonic() + 5.0
+        while w.prepared().frame.seq != 3 and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert w.prepared().image_u8 is None and "shape (10, 10)" in w.prepared().error and w.errors == 1
+        src.fail = True                      # the driver raises: frames stop getting newer (stale depth)
+        time.sleep(0.02)
+        assert w.latest().seq == 3 and w._thread.is_alive()
+        assert w.frames == 4
+    finally:
+        w.close()
+    assert src.closed and not w._thread.is_alive()
+
+
+def test_depth_worker_sync_mode_and_relay_only():
+    from mavrl_deploy.sensors.worker import DepthWorker
+
+    frames = _frames(2)
+    src = ListSource(frames)
+    w = DepthWorker(src, DEFAULT_SPEC, threaded=False)
+    w.sync()
+    assert w.latest() is None
+    src.advance()
+    w.sync()
+    assert w.prepared().frame is frames[0] and w._thread is None
+    w.sync()                                 # nothing new: nothing redone
+    assert w.frames == 1 and len(w.prep_ms) == 1
+    relay = DepthWorker(ListSource(frames), DEFAULT_SPEC, threaded=False, preprocess=False)
+    relay.source.advance()
+    relay.sync()
+    assert relay.latest() is frames[0] and relay.prepared() is None
+
+
+def _relevel_by_rays(d, k, q):
+    """relevel_depth's definition pixel by pixel: each level ray -> the source pixel on it -> that point's level depth."""
+    r_cam = quat_to_matrix(q)
+    m_cam_lvl = r_cam.T @ level_rotation(q)
+    h, w = d.shape
+    out = np.zeros_like(d)
+    for v in range(h):
+        for u in range(w):
+            ray = m_cam_lvl @ np.array([(u - k.cx_px) / k.fx_px, (v - k.cy_px) / k.fy_px, 1.0])
+            us, vs = k.cx_px + k.fx_px * ray[0] / ray[2], k.cy_px + k.fy_px * ray[1] / ray[2]
+            ui, vi = int(math.floor(us + 0.5)), int(math.floor(vs + 0.5))
+            if ray[2] > 0 and 0 <= ui < w and 0 <= vi < h and d[vi, ui] > 0:
+                src = np.array([(ui - k.cx_px) / k.fx_px, (vi - k.cy_px) / k.fy_px, 1.0])
+                out[v, u] = max(0, round(d[vi, ui] * float((m_cam_lvl.T @ src)[2])))
+    return out
+
+
+def test_relevel_homography_matches_the_per_pixel_definition():
+    k = CameraIntrinsics(106, 60, 53.0, 53.0, 53.0, 30.0)    # small: the reference is a Python loop
+    rng = np.random.default_rng(5)
+    d = rng.integers(300, 9000, (60, 106)).astype(np.uint16)
+    d[rng.random((60, 106)) < 0.1] = 0
+    for body in (quat_from_euler_zyx(0.1, math.radians(25.0), 0.4), quat_from_euler_zyx(-0.2, math.radians(-15.0), 2.0)):
+        _, q = camera_pose(np.zeros(3), body, (0, 0, 0), (0, 0, 0))
+        fast, _ = relevel_depth(d, k, q)
+        ref = _relevel_by_rays(d, k, q)
+        same = np.abs(fast.astype(int) - ref.astype(int)) <= 1           # +-1 mm: float32 rounding
+        assert same.mean() > 0.98, same.mean()                          # the rest: nearest-pixel ties at .5
+        assert (fast > 0).mean() == pytest.approx((ref > 0).mean(), abs=0.02)
+
+
+def test_attitude_history_interpolates_and_waits_for_the_exposure_time():
+    from mavrl_deploy.frames import quat_to_euler_zyx
+    from mavrl_deploy.sensors.worker import AttitudeHistory
+
+    h = AttitudeHistory()
+    assert h.at(0.0) is None
+    q0, q1 = quat_from_euler_zyx(0.0, 0.0, 0.0), quat_from_euler_zyx(0.0, 0.2, 0.0)
+    h.add(1.0, q0)
+    h.add(1.0, q1)                          # a repeated stamp (a telemetry snapshot) is ignored
+    h.add(1.1, -q1)                         # the other hemisphere: the same attitude
+    assert quat_to_euler_zyx(h.at(1.05))[1] == pytest.approx(0.1, abs=1e-3)
+    np.testing.assert_allclose(h.at(0.5), q0)                   # before the history: the oldest
+    assert h.at(1.2) is None                                    # not measured yet: wait
+    np.testing.assert_allclose(np.abs(h.at(1.2, wait=False)), np.abs(q1))
+
+
+def test_depth_worker_relevels_with_the_attitude_at_exposure():
+    from mavrl_deploy.sensors.worker import ATTITUDE_WAIT_POLLS, DepthWorker
+
+    w = generate_world(8, 3.0)
+    k = D435I_848X480
+    _, q_cam = camera_pose(w.start_enu_m, quat_from_euler_zyx(0.0, math.radians(15.0), 0.3), (0, 0, 0), (0, 0, 0))
+    tilted = render_depth_mm(w, k, w.start_enu_m, q_cam, 0.2, 10.0)
+    from mavrl_deploy.records import DepthFrame
+
+    frame = DepthFrame(tilted, 2.0, 7, k)
+    asked = []
+
+    def rotation(t_s, wait):
+        asked.append((t_s, wait))
+        return None if len(asked) < 3 else q_cam           # the telemetry reaches the exposure time at the 3rd poll
+
+    src = ListSource([frame])
+    src.advance()
+    worker = DepthWorker(src, DEFAULT_SPEC, threaded=False, camera_rotation=rotation)
+    worker.sync()
+    worker.sync()
+    assert worker.prepared() is None and worker.latest() is frame       # waiting for the attitude
+    worker.sync()
+    expected = preprocess_depth(relevel_depth(tilted, k, q_cam)[0], k)
+    assert np.array_equal(worker.prepared().image_u8, expected) and asked == [(2.0, True)] * 3
+    assert not np.array_equal(expected, preprocess_depth(tilted, k))
+    # Telemetry that never reaches the stamp: after ATTITUDE_WAIT_POLLS polls the newest attitude is used.
+    never = DepthWorker(ListSource([frame]), DEFAULT_SPEC, threaded=False,
+                        camera_rotation=lambda t, wait: None if wait else q_cam)
+    never.source.advance()
+    for _ in range(ATTITUDE_WAIT_POLLS):
+        never.sync()
+    assert never.prepared() is None
+    never.sync()
+    assert np.array_equal(never.prepared().image_u8, expected)

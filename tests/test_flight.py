@@ -247,3 +247,31 @@ def test_goal_must_be_finite(flight_models):
     with pytest.raises(ValueError, match="goal_enu_m"):
         FlightLoop(small_config(), None, None, type("P", (), {"depth_spec": None})(), None, None,
                    type("C", (), {"now": lambda self: 0.0})(), [1.0, math.nan, 2.0])
+
+
+def test_takeoff_turns_towards_the_goal():
+    """Training starts within +-45 deg of the goal's bearing (sim_bridge/env.py), so the take-off yaws to face it."""
+    from mavrl_deploy.flight import FlightLoop, LoopStats
+    from mavrl_deploy.safety import Action, Directive
+
+    class Recorder:
+        def __init__(self):
+            self.sent = []
+
+        def send_position_target(self, pos_enu_m, vel_enu_m_s, yaw_enu_rad):
+            self.sent.append(yaw_enu_rad)
+            return True
+
+        def log_position_setpoint(self, *a, **k):
+            return True
+
+    cfg = small_config()
+    loop = FlightLoop.__new__(FlightLoop)
+    loop.cfg, loop.stats, loop.link, loop.log = cfg, LoopStats(), Recorder(), Recorder()
+    tm = type("T", (), {"pos_enu_m": np.array([1.0, 2.0, 0.0])})()
+    for goal, expect in (((1.0, 30.0, 2.5), math.pi / 2), ((-20.0, -19.0, 2.5), -3 * math.pi / 4), ((1.5, 2.0, 2.5), 0.3)):
+        loop.goal_enu_m = np.array(goal)
+        loop._takeoff_t0 = None
+        loop._do_takeoff(Directive(Action.TAKEOFF, np.array([1.0, 2.0, 2.5]), 0.3), 0.0, tm)
+        loop._do_takeoff(Directive(Action.TAKEOFF, np.array([1.0, 2.0, 2.5]), 0.3), 0.5, tm)
+        assert loop.link.sent[-2:] == [pytest.approx(expect)] * 2, goal     # the goal overhead: the supervisor's yaw

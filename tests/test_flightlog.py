@@ -429,3 +429,110 @@ def test_mpc_result_is_logged_from_the_real_record(tmp_path):
     payload = next(FlightLogReader(tmp_path / "m.mcap").messages(["/mpc"])).payload
     assert payload["fallback"] and not payload["ok"] and payload["status"] == "deadline"
     assert payload["rates_frd_rad_s"] == pytest.approx([0.1, 0.2, -0.3]) and payload["solve_ms"] == 2.5
+
+
+# --- off the flight loop: image encoding, deferred reconstructions, a full disk in flight ------------
+
+
+def test_images_are_encoded_by_hand_exactly_as_json_would(tmp_path):
+    """_raw_image builds the JSON around sliced base64 (GIL-friendly); the bytes parse to what json.dumps would write."""
+    import base64
+
+    from mavrl_deploy.flightlog import B64_SLICE_BYTES, _raw_image
+
+    img = _depth(3, 1.25).depth_mm
+    assert img.nbytes > 4 * B64_SLICE_BYTES                   # several slices
+    payload = json.loads(_raw_image(1.25, img, "16UC1", seq=3))
+    assert payload["data"] == base64.b64encode(img.astype("<u2").tobytes()).decode()
+    assert {k: payload[k] for k in ("width", "height", "encoding", "step", "seq", "stamp_s", "frame_id")} == {
+        "width": 848, "height": 480, "encoding": "16UC1", "step": 1696, "seq": 3, "stamp_s": 1.25,
+        "frame_id": "camera_depth_optical"}
+    _check_against_schema(payload, SCHEMAS["foxglove.RawImage"], "/depth")
+    small = json.loads(_raw_image(math.nan, np.arange(6, dtype=np.uint8).reshape(2, 3), "mono8"))
+    assert small["stamp_s"] is None and base64.b64decode(small["data"]) == bytes(range(6))
+
+
+def test_deferred_reconstruction_runs_on_the_writer_only_when_due(tmp_path):
+    clock = ManualClock(0.0)
+    w = FlightLogWriter(tmp_path / "r.mcap", clock, replace(LoggingConfig(), recon_rate_hz=2.0))
+    calls = []
+
+    def decode(k):
+        def run():
+            calls.append(k)
+            return np.full((3, 8, 8), k, dtype=np.uint8)
+        return run
+
+    for i in range(20):                                       # 10 Hz policy steps over 2 s, reconstructions at 2 Hz
+        clock.advance(0.1)
+        w.log_reconstruction(clock.now(), decode(i))
+
+    def broken():
+        raise RuntimeError("decoder failed")
+
+    clock.advance(1.0)
+    w.log_reconstruction(clock.now(), broken)
+    stats = w.close()
+    assert calls == [0, 5, 10, 15]
+    assert stats.encode_errors == 1 and stats.failure is None
+    with FlightLogReader(tmp_path / "r.mcap") as reader:
+        imgs = list(reader.messages(["/reconstruction"]))
+    assert len(imgs) == 4 and all(m.payload["width"] == 24 and m.payload["height"] == 8 for m in imgs)
+
+
+class FillingDisk:
+    """The log's file object; once `full` is set its write() raises ENOSPC (the lowest level a full disk shows at)."""
+
+    def __init__(self, f) -> None:
+        self._f = f
+        self.full = False
+        self.refused = 0
+
+    def write(self, data):
+        if self.full:
+            import errno
+
+            self.refused += 1
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return self._f.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+
+@pytest.mark.integration
+def test_disk_full_in_flight_stops_logging_with_an_event_and_the_flight_goes_on(tmp_path, tmp_path_factory, monkeypatch):
+    import builtins
+
+    from test_failsafes import assert_safe_end, fly_with_fault
+    from test_flight import build_models, small_config
+
+    from mavrl_deploy import flightlog
+    from sim_bridge.world import generate_world
+
+    models = build_models(tmp_path_factory.getbasetemp() / "flight-models")
+    files: list[FillingDisk] = []
+
+    def open_log(path, mode="r", *args, **kwargs):
+        f = builtins.open(path, mode, *args, **kwargs)
+        if "w" in mode and str(path).endswith(".mcap"):
+            f = FillingDisk(f)
+            files.append(f)
+        return f
+
+    monkeypatch.setattr(flightlog, "open", open_log, raising=False)
+    cfg = small_config()
+    f = fly_with_fault(cfg, generate_world(1, obstacle_free=True), models["goal"], tmp_path,
+                       lambda loop, sim, t: setattr(files[0], "full", True), ahead_m=6.0)
+    codes = f.result.event_codes()
+    assert f.result.phase == Phase.DONE and codes.index("log_stopped") < codes.index("goal_reached"), codes
+    ev = next(e for e in f.result.events if e.code == "log_stopped")
+    assert "No space left on device" in ev.reason and "flight goes on" in ev.reason
+    assert files[0].refused > 0 and f.loop.log.failure is not None
+    assert_safe_end(f, "landed")
+    # What was flushed before the disk filled reads back: the take-off is in the log, the failure is reported.
+    with FlightLogReader(f.log_path) as reader:
+        codes_logged = [e["code"] for e in reader.events()]
+        summary = reader.summary()
+    assert "takeoff_done" in codes_logged and "goal_reached" not in codes_logged
+    assert not summary.complete and summary.topics.get("/telemetry", 0) > 0

@@ -1,0 +1,1 @@
+"""AvoidBench-style evaluation of the MAVRL stack (`mavrl bench`): trials, metrics, runners, baselines, statistics, plots."""
