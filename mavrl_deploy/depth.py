@@ -317,6 +317,27 @@ def camera_pose(pos_enu_m: np.ndarray, q_enu_flu: np.ndarray, position_body_m, r
     return cam_pos, matrix_to_quat(r_enu_flu @ r_flu_link @ _R_LINK_OPTICAL)
 
 
+def ground_in_range(pos_enu_m, q_enu_flu, cam) -> bool:
+    """Whether flat ground at z = 0 lies within cam.depth_min_m..depth_max_m somewhere in the image (cam: CameraConfig).
+
+    A working depth camera always returns some in-range pixels when this holds; when it does not (nose up in
+    open space, the ground beyond the range) an image with no data is a true picture of open space, not a
+    fault (safety.depth_frame_problem's content check). Samples a 9 x 9 grid of pixels, depth along the axis.
+    """
+    cam_pos, q_enu_cam = camera_pose(pos_enu_m, q_enu_flu, cam.position_body_m, cam.rpy_body_deg)
+    u = (np.linspace(0.0, cam.width_px - 1.0, 9) - cam.cx_px) / cam.fx_px
+    v = (np.linspace(0.0, cam.height_px - 1.0, 9) - cam.cy_px) / cam.fy_px
+    uu, vv = np.meshgrid(u, v)
+    rays_cam = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])      # optical frame, unit depth
+    down_enu = (quat_to_matrix(q_enu_cam) @ rays_cam)[2]                 # world z change per metre of depth
+    height_m = float(cam_pos[2])
+    if height_m <= 0.0:
+        return True
+    with np.errstate(divide="ignore"):
+        depth_m = np.where(down_enu < 0.0, height_m / -down_enu, np.inf)
+    return bool(np.any((depth_m >= cam.depth_min_m) & (depth_m <= cam.depth_max_m)))
+
+
 def level_rotation(q_enu_cam: np.ndarray) -> np.ndarray:
     """R_enu_level (3x3): the gravity-aligned optical frame with the camera's heading (no roll/pitch)."""
     r = quat_to_matrix(np.asarray(q_enu_cam, dtype=float))

@@ -63,6 +63,7 @@ import numpy as np
 
 from mavrl_deploy.clock import MonotonicClock
 from mavrl_deploy.config import DroneConfig, FlightConfig
+from mavrl_deploy.depth import ground_in_range
 from mavrl_deploy.estimator import Estimator, EstimatorNotReady
 from mavrl_deploy.observation import compute_x_t_from_world_velocity
 from mavrl_deploy.records import PolicyAction, RateThrustCommand
@@ -382,6 +383,9 @@ class FlightLoop:
             # brakes, to see it healthy again).
             cam = self.cfg.camera
             frac = self.cfg.safety.depth_min_valid_fraction if self.phase in (Phase.AVOID, Phase.BRAKE) else 0.0
+            # Nose up in open space the ground leaves the range and "no data" is the truth, not a fault.
+            if frac > 0.0 and tm is not None and not ground_in_range(tm.pos_enu_m, tm.q_enu_flu, cam):
+                frac = 0.0
             problem = depth_frame_problem(frame, cam.depth_min_m, cam.depth_max_m, frac)
             if problem is not None and self._depth_problem is None:     # once per bad spell, not per frame
                 log.warning("flight: depth unusable: %s", problem)

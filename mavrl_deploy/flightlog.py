@@ -194,6 +194,8 @@ def _raw_image(stamp_s: float, img: np.ndarray, encoding: str, seq: int = 0) -> 
     the megabyte string for characters to escape while holding the GIL (~13 ms a D435i frame), and the base64
     alphabet has none."""
     img = np.ascontiguousarray(img)
+    if img.dtype.kind == "f":   # a faulty float stream is logged as what it was, NaN/Inf as 0 = no data
+        img = np.nan_to_num(img, nan=0.0, posinf=0.0, neginf=0.0)
     h, w = img.shape[:2]
     data = img.astype("<u2", copy=False).tobytes() if encoding == "16UC1" else img.astype(np.uint8, copy=False).tobytes()
     head = {"timestamp": _stamp(stamp_s), "frame_id": DEPTH_FRAME_ID, "width": int(w), "height": int(h),

@@ -331,3 +331,26 @@ def test_depth_worker_relevels_with_the_attitude_at_exposure():
     assert never.prepared() is None
     never.sync()
     assert np.array_equal(never.prepared().image_u8, expected)
+
+
+def test_ground_in_range_follows_the_camera_geometry():
+    # D435i 848x480, fy = 425, cy = 240: the bottom row looks atan(239.5 / 425) = 29.4 deg below the axis.
+    from mavrl_deploy.config import CameraConfig
+    from mavrl_deploy.depth import ground_in_range
+    from mavrl_deploy.frames import quat_from_euler_zyx
+
+    cam = CameraConfig(position_body_m=(0.0, 0.0, 0.0))
+    pos = np.array([3.0, -1.0, 2.5])
+    # Level at 2.5 m: the bottom-centre pixel meets the ground at depth 2.5 / (239.5 / 425) = 4.44 m, in range.
+    assert ground_in_range(pos, quat_from_euler_zyx(0.0, 0.0, 1.0), cam)
+    # Nose up 20 deg (FLU pitch -20): the lowest rays dip 9.4 deg, the ground is met beyond 10 m: open view.
+    assert not ground_in_range(pos, quat_from_euler_zyx(0.0, np.radians(-20.0), 1.0), cam)
+    # Nose up 15 deg: the bottom corners still reach it within 10 m.
+    assert ground_in_range(pos, quat_from_euler_zyx(0.0, np.radians(-15.0), 1.0), cam)
+    # 30 m up, level: even the bottom row meets the ground at 30 / (239.5 / 425) = 53 m: open view.
+    assert not ground_in_range(np.array([0.0, 0.0, 30.0]), quat_from_euler_zyx(0.0, 0.0, 0.0), cam)
+    # Nose down 45 deg at 30 m: the axis meets it at 30 / sin(45 deg) = 42 m, the bottom row at 30 / sin(74.4 deg)
+    # * cos(29.4 deg) = 27 m: still beyond 10 m.
+    assert not ground_in_range(np.array([0.0, 0.0, 30.0]), quat_from_euler_zyx(0.0, np.radians(45.0), 0.0), cam)
+    # At or below the EKF origin's height the check cannot tell: it assumes the ground is in view.
+    assert ground_in_range(np.array([0.0, 0.0, -0.1]), quat_from_euler_zyx(0.0, np.radians(-60.0), 0.0), cam)
