@@ -108,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kin-episodes", type=int, default=5, help="kinematic-env episodes per map")
     ap.add_argument("--out", default="runs/bench-dry-run", help="per-map dry-run folders (logs, plots)")
     ap.add_argument("--lockstep", action="store_true", help="fly against the in-process lockstep sim (see above)")
+    ap.add_argument("--setpoint", choices=("attitude", "rates"), default=None,
+                    help="mavlink.setpoint (default: the sim config's); a non-default one gets its own results file")
     args = ap.parse_args(argv)
     if args.maps < 1:
         print("dry_run_success: --maps must be >= 1", file=sys.stderr)
@@ -126,6 +128,9 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_sim_config()
     if args.lockstep:
         cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_deadline_ms=LOCKSTEP_MPC_DEADLINE_MS))
+    default_setpoint = cfg.mavlink.setpoint
+    if args.setpoint is not None:
+        cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, setpoint=args.setpoint))
     policy, mpc = load_policy_and_mpc(cfg, model_dir)
     lo, hi = args.radius
     worlds = [generate_world(args.seed_base + i, poisson_radius_m=lo + (hi - lo) * (i + 0.5) / args.maps)
@@ -173,8 +178,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name}={value:.3f}" if isinstance(value, float) else f"{name}={value}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     results = RESULTS.with_name("dry_run_success_lockstep.json") if args.lockstep else RESULTS
+    if cfg.mavlink.setpoint != default_setpoint:
+        results = results.with_name(f"{results.stem}_{cfg.mavlink.setpoint}.json")
     results.write_text(json.dumps({"figures": figures, "model": str(model_dir), "maps": n, "radius_m": [lo, hi],
                                    "mode": "lockstep" if args.lockstep else "two processes, real time",
+                                   "setpoint": cfg.mavlink.setpoint,
                                    "loadavg_1min": os.getloadavg()[0],
                                    "seed_base": args.seed_base, "kin_episodes_per_map": args.kin_episodes,
                                    "wall_s": time.monotonic() - t_start, "runs": runs}, indent=2, default=str))

@@ -179,14 +179,14 @@ def lagged_command(t_cmd_s: np.ndarray, u_cmd: np.ndarray, t_query_s: np.ndarray
 
 def hover_samples_from_log(path: str | Path, motor_time_constant_s: float = 0.03) -> HoverSamples:
     """Read /setpoint and /telemetry from an MCAP flight log into airborne `HoverSamples`."""
-    from mavrl_deploy.flightlog import FlightLogReader
+    from mavrl_deploy.flightlog import MPC_SETPOINT_KINDS, FlightLogReader
 
     t_cmd, u_cmd, tm = [], [], []
     with FlightLogReader(path) as reader:
         for m in reader.messages(["/setpoint", "/telemetry"]):
             p = m.payload
             if m.topic == "/setpoint":
-                if p.get("kind") == "rates" and p.get("sent", True) and p.get("thrust_norm") is not None:
+                if p.get("kind") in MPC_SETPOINT_KINDS and p.get("sent", True) and p.get("thrust_norm") is not None:
                     t_cmd.append(float(p["t_s"] if p.get("t_s") is not None else m.publish_time_s))
                     u_cmd.append(float(p["thrust_norm"]))
             else:

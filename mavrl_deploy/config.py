@@ -127,6 +127,14 @@ class MavlinkConfig:
     heartbeat_timeout_s: float = spec(10.0, 0.5, 300.0, "wait this long for the autopilot's first heartbeat")
     command_timeout_s: float = spec(1.0, 0.05, 10.0, "wait this long for COMMAND_ACK before resending")
     command_retries: int = spec(3, 0, 10, "resends of an unacknowledged COMMAND_LONG")
+    setpoint: str = spec("attitude", doc="what the MPC's command goes out as: attitude (its body rates integrated "
+                         "into an attitude target + thrust; a setpoint held after a link loss is a bounded tilt) or "
+                         "rates (SET_ATTITUDE_TARGET type_mask 128; a held one keeps the vehicle rotating)",
+                         choices=("attitude", "rates"))
+    attitude_p_per_s: tuple[float, float, float] = spec((6.5, 6.5, 2.8), 0.5, 50.0,
+                                                        "the autopilot's attitude P gains roll, pitch, yaw (PX4 "
+                                                        "MC_ROLL_P, MC_PITCH_P, MC_YAW_P; ArduPilot ATC_ANG_*_P)",
+                                                        length=3)
     ardupilot_mode: str = spec("GUIDED", doc="ArduPilot companion mode", choices=("GUIDED", "GUIDED_NOGPS"))
     ardupilot_thrust: str = spec("climb_rate", doc="how ArduPilot reads SET_ATTITUDE_TARGET.thrust: climb_rate "
                                  "(0.5 = hold, the default) or thrust (GUID_OPTIONS bit 3 set)",

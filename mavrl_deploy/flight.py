@@ -15,7 +15,10 @@ Executing a directive (safety.Action):
   and holds the altitude; HOLD a position and yaw.
 - POLICY: every policy_period_s (0.1 s, the training sim_dt) a policy step on the newest depth frame and x_t
   (paper Eq. 4) from the estimated state AT THE IMAGE'S EXPOSURE TIME; every tick the MPC turns the latest
-  action into body rates + thrust from the state predicted to the command time, sent as SET_ATTITUDE_TARGET.
+  action into body rates + thrust from the state predicted to the command time, sent as SET_ATTITUDE_TARGET:
+  by default as an attitude target (`attitude_target.py`: the rates integrated over the autopilot's attitude
+  loop time constant, tilt-limited), so that the setpoint the autopilot keeps flying for COM_OF_LOSS_T after
+  the link dies is a bounded tilt; `mavlink.setpoint = "rates"` sends the body rates themselves.
   The LSTM memory and the MPC warm start are reset whenever the avoid phase (re)starts, as every training
   episode started with zero memory. While braking from a policy fault the policy keeps being stepped at its
   rate so the supervisor can see it healthy again (or land after brake_timeout_s).
@@ -39,11 +42,11 @@ reconstructions run on that thread too, and `run()` shortens the interpreter's G
 (GIL_SWITCH_S) so those threads hand the GIL back within a fraction of a millisecond, freezes what start-up
 built out of the garbage collector's reach and runs the collector between ticks instead of inside them.
 
-Starvation (issue 12): rate setpoints are only safe from a live loop (PX4 keeps flying the last body rates
-until COM_OF_LOSS_T), so `StarvationMonitor` watches the deadline misses (flight.starve_*). Starved while
-the policy flies: the loop stops running the policy and the MPC and holds the vehicle on the autopilot's
-own position controller (brake, then hold where it stopped), which stays sane at any setpoint rate; a
-`loop_starved` event says why ("N overruns in X s, max Y ms"). Healthy again for starve_recover_s: a
+Starvation (issue 12): MPC setpoints are only safe from a live loop (PX4 keeps flying the last one until
+COM_OF_LOSS_T, and it was computed for one period), so `StarvationMonitor` watches the deadline misses
+(flight.starve_*). Starved while the policy flies: the loop stops running the policy and the MPC and holds
+the vehicle on the autopilot's own position controller (brake, then hold where it stopped), which stays sane
+at any setpoint rate; a `loop_starved` event says why ("N overruns in X s, max Y ms"). Healthy again for starve_recover_s: a
 `loop_recovered` event, the LSTM memory and MPC warm start are reset, and the policy flies again. Starved
 for longer than starve_land_s: the loop asks the supervisor to land. If the log stops (disk full, I/O
 error) a `log_stopped` event goes to the journal and the supervisor's events; the flight goes on.
@@ -61,6 +64,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mavrl_deploy import frames
+from mavrl_deploy.attitude_target import attitude_lead_s, attitude_target_enu_flu
 from mavrl_deploy.clock import MonotonicClock
 from mavrl_deploy.config import DroneConfig, FlightConfig
 from mavrl_deploy.depth import ground_in_range
@@ -266,6 +271,8 @@ class FlightLoop:
         self.goal_enu_m = goal
         self.notifier = notifier
         self.period_s = 1.0 / cfg.flight.setpoint_rate_hz
+        self._attitude_lead_s = attitude_lead_s(cfg.mavlink.attitude_p_per_s, self.period_s)
+        self._max_tilt_rad = math.radians(cfg.airframe.max_tilt_deg)
         self.supervisor = Supervisor(cfg.safety, cfg.flight, goal, start_t_s=clock.now(), auto_start=auto_start)
         self.estimator = Estimator(cfg.estimator)
         self.stats = LoopStats()
@@ -719,7 +726,13 @@ class FlightLoop:
         self._mpc_ok = bool(np.all(np.isfinite(cmd.rates_frd_rad_s)) and math.isfinite(cmd.thrust_norm))
         # ArduPilot in climb-rate mode reads thrust as a climb rate: the one the action asks for.
         climb = float(est.vel_enu_m_s[2] + self._action.accel_heading_m_s2[2] * self.cfg.flight.policy_period_s)
-        sent = self.link.send_rate_thrust(cmd, climb_rate_m_s=climb)
+        q_sp = None
+        if self.cfg.mavlink.setpoint == "attitude" and self._mpc_ok:
+            q_sp = attitude_target_enu_flu(est.q_enu_flu, frames.rates_frd_to_flu(cmd.rates_frd_rad_s),
+                                           self._attitude_lead_s, self._max_tilt_rad)
+            sent = self.link.send_attitude_thrust(q_sp, cmd.thrust_norm, climb_rate_m_s=climb)
+        else:
+            sent = self.link.send_rate_thrust(cmd, climb_rate_m_s=climb)
         self.stats.mpc_ms.append((time.perf_counter() - t0) * 1e3)
         self.stats.rate_setpoints += int(sent)
         self.stats.mpc_fallbacks += int(res.used_fallback)
@@ -727,7 +740,7 @@ class FlightLoop:
         if self._mpc_fail_streak >= MPC_FAIL_TICKS and self._mpc_problem is None:
             self._mpc_problem = f"the MPC solver failed {self._mpc_fail_streak} ticks in a row (last: {res.reason})"
         self.log.log_mpc_result(now, res)
-        self.log.log_setpoint(cmd, sent=sent)
+        self.log.log_setpoint(cmd, sent=sent, q_enu_flu=q_sp)
 
     # -- systemd ----------------------------------------------------------------------------------
 

@@ -23,7 +23,7 @@ Topics (Foxglove schemas where one exists, ours otherwise):
 | /x_t                 | mavrl.Observation        | the policy's 7-number state (paper Eq. 4)              |
 | /action              | mavrl.PolicyAction       | heading-frame acceleration + yaw rate (+ raw tanh)     |
 | /mpc                 | mavrl.MpcOutput          | rates, thrust, solve time, fallback                    |
-| /setpoint            | mavrl.Setpoint           | what was sent to the autopilot                         |
+| /setpoint            | mavrl.Setpoint           | what was sent: kind rates / attitude (MPC), position   |
 | /supervisor/event    | mavrl.SupervisorEvent    | every transition with its reason                       |
 | /log                 | foxglove.Log             | the same events as text, for Foxglove's log panel      |
 | /loop_timing         | mavrl.LoopTiming         | tick time, overruns                                    |
@@ -65,6 +65,8 @@ NOMINAL_EVENT_CODES = frozenset({"preflight_ok", "armed", "takeoff_done", "goal_
 # foxglove.Log levels.
 LOG_INFO, LOG_WARNING, LOG_ERROR = 2, 3, 4
 # The reader refuses chunks that claim more than this (our writer's chunks are <= 64 MiB).
+# /setpoint kinds that carry the MPC's command (rates + thrust; "attitude" also the attitude target it went out as)
+MPC_SETPOINT_KINDS = ("rates", "attitude")
 MAX_CHUNK_BYTES = 1 << 30
 # Give the writer thread this long to drain and finish the file on close().
 CLOSE_TIMEOUT_S = 10.0
@@ -135,7 +137,8 @@ SCHEMAS: dict[str, dict] = {
         "fallback": _BOOL, "status": _STR}, extra=True),
     "mavrl.Setpoint": _obj("mavrl.Setpoint", "a setpoint sent to the autopilot", {
         "t_s": _NUM, "kind": _STR, "sent": _BOOL, "rates_frd_rad_s": _vec(3), "thrust_norm": _NUM,
-        "thrust_field": _NUM, "pos_enu_m": _vec(3), "vel_enu_m_s": _vec(3), "yaw_enu_rad": _NUM}),
+        "thrust_field": _NUM, "pos_enu_m": _vec(3), "vel_enu_m_s": _vec(3), "yaw_enu_rad": _NUM,
+        "q_enu_flu": _vec(4)}),
     "mavrl.SupervisorEvent": _obj("mavrl.SupervisorEvent", "a supervisor transition or note with its reason", {
         "t_s": _NUM, "from_phase": _STR, "to_phase": _STR, "code": _STR, "reason": _STR}),
     "mavrl.LoopTiming": _obj("mavrl.LoopTiming", "control-loop timing (ms)", {
@@ -450,11 +453,18 @@ class FlightLogWriter:
                             fallback=result.used_fallback, status=result.reason)
 
     @_never_raises
-    def log_setpoint(self, cmd, sent: bool = True, thrust_field: float | None = None) -> bool:
-        """A records.RateThrustCommand as sent (thrust_field: what the wire carried, e.g. ArduPilot climb rate)."""
-        return self._put("/setpoint", cmd.stamp_s, lambda c: {
-            "t_s": _f(c.stamp_s), "kind": "rates", "sent": bool(sent), "rates_frd_rad_s": _v(c.rates_frd_rad_s),
-            "thrust_norm": _f(c.thrust_norm), "thrust_field": None if thrust_field is None else _f(thrust_field)}, cmd, 250)
+    def log_setpoint(self, cmd, sent: bool = True, thrust_field: float | None = None, q_enu_flu=None) -> bool:
+        """A records.RateThrustCommand as sent: kind "rates", or "attitude" with the attitude target q_enu_flu it
+        went out as (thrust_field: what the wire carried, e.g. ArduPilot climb rate)."""
+        def encode(c) -> dict:
+            d = {"t_s": _f(c.stamp_s), "kind": "rates" if q_enu_flu is None else "attitude", "sent": bool(sent),
+                 "rates_frd_rad_s": _v(c.rates_frd_rad_s), "thrust_norm": _f(c.thrust_norm),
+                 "thrust_field": None if thrust_field is None else _f(thrust_field)}
+            if q_enu_flu is not None:
+                d["q_enu_flu"] = _v(q_enu_flu)
+            return d
+
+        return self._put("/setpoint", cmd.stamp_s, encode, cmd, 250)
 
     @_never_raises
     def log_position_setpoint(self, stamp_s: float, pos_enu_m=None, vel_enu_m_s=None, yaw_enu_rad: float | None = None,

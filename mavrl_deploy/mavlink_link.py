@@ -10,7 +10,7 @@ Contract for the flight loop (one thread owns the link):
   Call it every tick (>= 50 Hz). It raises nothing: malformed bytes, wrongly signed or unsigned
   messages (when signing is on), messages from other system ids and read errors are counted in
   `stats`.
-- `send_rate_thrust()` / `send_position_target()` stream setpoints; PX4 needs them at >= 2 Hz
+- `send_attitude_thrust()` / `send_rate_thrust()` / `send_position_target()` stream setpoints; PX4 needs them at >= 2 Hz
   (COM_OF_LOSS_T = 1 s, PX4_BEHAVIOUR.md), ArduPilot within GUID_TIMEOUT (3 s). They never raise and
   never transmit a non-finite number.
 - `set_mode()` / `arm()` / `disarm()` block until COMMAND_ACK (calling `on_wait` meanwhile, so the
@@ -941,6 +941,25 @@ class MavlinkLink:
             self._time_boot_ms(), self.cfg.target_system, self.cfg.target_component,
             mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0],
             float(rates[0]), float(rates[1]), float(rates[2]), thrust))
+
+    def send_attitude_thrust(self, q_enu_flu: np.ndarray, thrust_norm: float,
+                             climb_rate_m_s: float | None = None) -> bool:
+        """SET_ATTITUDE_TARGET, type_mask 7 (ignore the body rates): an attitude target (body FLU -> world
+        ENU, sent as FRD -> NED) + thrust, with `climb_rate_m_s` as in send_rate_thrust(). Returns False (and
+        sends nothing) for a non-finite or non-unit quaternion or a non-finite thrust."""
+        q = np.asarray(q_enu_flu, dtype=float)
+        if (q.shape != (4,) or not np.all(np.isfinite(q)) or abs(float(np.linalg.norm(q)) - 1.0) > 1e-3
+                or not math.isfinite(thrust_norm)):
+            self.stats.nonfinite_setpoints += 1
+            return False
+        q_ned_frd = frames.quat_flu_enu_to_frd_ned(q)
+        thrust = self.dialect.thrust_field(thrust_norm, climb_rate_m_s)
+        m = mavlink
+        mask = (m.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE | m.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                | m.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+        return self._send(lambda: self._conn.mav.set_attitude_target_send(
+            self._time_boot_ms(), self.cfg.target_system, self.cfg.target_component, mask,
+            [float(x) for x in q_ned_frd], 0.0, 0.0, 0.0, thrust))
 
     def send_position_target(self, pos_enu_m=None, vel_enu_m_s=None, accel_enu_m_s2=None,
                              yaw_enu_rad: float | None = None, yaw_rate_enu_rad_s: float | None = None) -> bool:

@@ -2,7 +2,8 @@
 
 The policy (DESIGN.md §1) commands every 0.1 s a kinematic acceleration in the heading frame (yaw-only FLU)
 and an ENU yaw rate, as its training kinematics (paper Eq. 3) integrate them. The autopilot wants body rates
-and a collective thrust at 50-100 Hz (PX4 SET_ATTITUDE_TARGET, type_mask 128). In the paper the Agilicious
+and a collective thrust at 50-100 Hz (SET_ATTITUDE_TARGET; the flight loop sends them as an attitude target,
+`attitude_target.py`, or as rates with type_mask 128). In the paper the Agilicious
 MPC bridges the two; here `AccelMpc` does, on the companion computer's CPU:
 
 - Model: quadrotor with velocity v (world ENU), attitude q (w, x, y, z; body FLU -> world ENU), the

@@ -69,7 +69,8 @@ class PolicyAction:
 
 @dataclass(frozen=True)
 class RateThrustCommand:
-    """What SET_ATTITUDE_TARGET (type_mask 128) carries: FRD body rates and thrust 0..1."""
+    """The MPC's command: FRD body rates and thrust 0..1 (SET_ATTITUDE_TARGET type_mask 128 carries it as is;
+    the flight loop's default attitude setpoint integrates the rates first, `attitude_target.py`)."""
 
     rates_frd_rad_s: np.ndarray     # (3,) roll, pitch, yaw rate in body FRD
     thrust_norm: float              # collective thrust normalised 0..1 (hover = airframe.hover_thrust)

@@ -22,7 +22,7 @@ from test_flight import build_models, mission_goal, small_config
 
 from mavrl_deploy.config import PACKAGE_ROOT, load_config
 from mavrl_deploy.dryrun import config_to_toml
-from mavrl_deploy.flightlog import TOPICS, FlightLogReader
+from mavrl_deploy.flightlog import MPC_SETPOINT_KINDS, TOPICS, FlightLogReader
 
 
 @pytest.fixture(scope="session")
@@ -110,7 +110,7 @@ def test_two_process_mission_takeoff_goal_landing(flight_models, mission, tmp_pa
     with FlightLogReader(out / "flight.mcap") as reader:
         s = reader.summary()
         events = {e["code"]: e["t_s"] for e in reader.events()}
-        rate_t = np.array([m.payload["t_s"] for m in reader.messages(["/setpoint"]) if m.payload["kind"] == "rates"
+        rate_t = np.array([m.payload["t_s"] for m in reader.messages(["/setpoint"]) if m.payload["kind"] in MPC_SETPOINT_KINDS
                            and events["takeoff_done"] < m.payload["t_s"] < events["goal_reached"]])
     assert s.complete and set(TOPICS) <= set(s.topics), set(TOPICS) - set(s.topics)
     # Real time on a shared machine: the loop must hold at least the 50 Hz floor (configured 100 Hz).

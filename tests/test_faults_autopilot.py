@@ -18,7 +18,7 @@ from __future__ import annotations
 import pytest
 from test_faults_harness import assert_safe_end, build_models, fly_faulted, load_parts, report, small_config
 
-from mavrl_deploy.flightlog import FlightLogReader
+from mavrl_deploy.flightlog import MPC_SETPOINT_KINDS, FlightLogReader
 from mavrl_deploy.safety import Phase
 
 pytestmark = pytest.mark.integration
@@ -111,7 +111,7 @@ def test_mpc_solver_failing_every_tick_flies_the_fallback_then_brakes_and_lands(
     assert MPC_FAIL_TICKS / cfg.flight.setpoint_rate_hz - 0.05 <= dt <= MPC_FAIL_TICKS / cfg.flight.setpoint_rate_hz + 0.1
     with FlightLogReader(f.log_path) as reader:
         mpc_log = [m.payload for m in reader.messages(["/mpc"]) if f.watch.t_fault <= m.payload["t_s"] < ev.t_s]
-        rates = [m.payload for m in reader.messages(["/setpoint"]) if m.payload["kind"] == "rates"
+        rates = [m.payload for m in reader.messages(["/setpoint"]) if m.payload["kind"] in MPC_SETPOINT_KINDS
                  and f.watch.t_fault <= m.payload["t_s"] < ev.t_s]
     assert len(mpc_log) >= MPC_FAIL_TICKS - 2 and all(p["status"] == "qp_failed" and p["fallback"] for p in mpc_log)
     assert len(rates) >= MPC_FAIL_TICKS - 2 and all(p["sent"] for p in rates)

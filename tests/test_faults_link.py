@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from test_faults_harness import assert_safe_end, build_models, fly_faulted, report, small_config
 
-from mavrl_deploy.flightlog import FlightLogReader
+from mavrl_deploy.flightlog import MPC_SETPOINT_KINDS, FlightLogReader
 from mavrl_deploy.safety import Phase
 
 pytestmark = pytest.mark.integration
@@ -77,15 +77,15 @@ def test_fifty_percent_loss_brakes_and_recovers_never_crashes(flight_models, emp
         sps = [m.payload for m in reader.messages(["/setpoint"])]
     during = [p for p in sps if window["t0"] <= p["t_s"] < t_end]
     after = [p for p in sps if t_end <= p["t_s"] < t_end + 1.0]
-    # Late telemetry under 50 % loss: the avoid phase flew position-control brakes among its rate setpoints ...
-    assert any(p["kind"] == "position" for p in during) and any(p["kind"] == "rates" for p in during)
+    # Late telemetry under 50 % loss: the avoid phase flew position-control brakes among its MPC setpoints ...
+    assert any(p["kind"] == "position" for p in during) and any(p["kind"] in MPC_SETPOINT_KINDS for p in during)
     report("link_loss_50pct_first_brake", min(p["t_s"] for p in during if p["kind"] == "position") - window["t0"])
-    # ... and once the loss ended the policy flew again (rate setpoints) within a second, or it had handed over.
+    # ... and once the loss ended the policy flew again (MPC setpoints) within a second, or it had handed over.
     if f.result.phase == Phase.RELEASED:
         assert codes[-1] == "telemetry_stale", codes
         assert_safe_end(f, "hovering")
     else:
-        assert sum(p["kind"] == "rates" for p in after) > 50, codes
+        assert sum(p["kind"] in MPC_SETPOINT_KINDS for p in after) > 50, codes
         assert f.result.phase == Phase.DONE, codes
         assert_safe_end(f, "landed")
     # While we were in charge our setpoint stream never paused near PX4's 1 s offboard-loss timeout.

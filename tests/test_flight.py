@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from mavrl_deploy.config import DroneConfig, load_sim_config
-from mavrl_deploy.flightlog import TOPICS, FlightLogReader
+from mavrl_deploy.flightlog import MPC_SETPOINT_KINDS, TOPICS, FlightLogReader
 
 # 212x120 keeps the D435i's 848x480 aspect and field of view at 1/16 of the pixels: the lockstep renders
 # every frame in the test's thread, and the stock camera would cost ~30 ms a frame on this machine.
@@ -176,7 +176,7 @@ def test_lockstep_mission_takeoff_goal_land_and_log(flight_models, empty_world, 
     with FlightLogReader(tmp_path / "flight.mcap") as reader:
         msgs = list(reader.messages(["/setpoint", "/supervisor/event", "/x_t", "/action", "/mpc"]))
         summary = reader.summary()
-    rate_sp = [m for m in msgs if m.topic == "/setpoint" and m.payload["kind"] == "rates"
+    rate_sp = [m for m in msgs if m.topic == "/setpoint" and m.payload["kind"] in MPC_SETPOINT_KINDS
                and ev["takeoff_done"].t_s < m.payload["t_s"] < ev["goal_reached"].t_s]
     assert len(rate_sp) / avoid_s == pytest.approx(cfg.flight.setpoint_rate_hz, rel=0.05)
     assert all(m.payload["sent"] for m in rate_sp)

@@ -17,7 +17,7 @@ from test_flight import build_models, small_config
 
 from mavrl_deploy.config import FlightConfig
 from mavrl_deploy.flight import StarvationMonitor
-from mavrl_deploy.flightlog import FlightLogReader
+from mavrl_deploy.flightlog import MPC_SETPOINT_KINDS, FlightLogReader
 from mavrl_deploy.safety import Phase
 
 DELAY_S = 0.03           # every tick held 30 ms: 3 periods at 100 Hz, the loop manages ~33 Hz
@@ -74,7 +74,8 @@ def _flight(flight_models, world, tmp_path, cfg, stop_after_s: float | None):
 
 def _rate_setpoints_between(log_path, t0: float, t1: float) -> int:
     with FlightLogReader(log_path) as reader:
-        return sum(1 for m in reader.messages(["/setpoint"]) if m.payload["kind"] == "rates" and t0 < m.payload["t_s"] < t1)
+        return sum(1 for m in reader.messages(["/setpoint"])
+                   if m.payload["kind"] in MPC_SETPOINT_KINDS and t0 < m.payload["t_s"] < t1)
 
 
 def test_starved_loop_holds_position_then_resumes_and_arrives(flight_models, empty_world, tmp_path):
