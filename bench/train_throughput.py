@@ -4,9 +4,10 @@ One step of the training VecEnv (sim_bridge.env.MavrlVecEnv) for B drones on a f
 4 m): Eq. 3 kinematics + swept collision, the level-camera render with the parametric stereo noise
 (sim_bridge.camera.render_training_batch), mavrl_deploy.depth.preprocess_depth_batch, the frozen VAE
 encoder + LSTM (mavrl_deploy.learning.encoder.FrozenEncoder), episode resets. The chosen configuration
-(bf16 channels_last encoder, the training's torch thread count) is timed against the baseline (fp32 NCHW
-encoder) in alternating rounds, so the shared machine's load hits both alike; a breakdown times each part
-alone. `--long` adds a whole PPO iteration (rollout + 10-epoch update) to give the end-to-end training rate.
+(bf16 channels_last encoder, the training's torch thread count and env lanes: threads that each render and
+encode a share of the batch) is timed against the baseline (fp32 NCHW encoder, one lane) and against the
+same encoder in one lane, in alternating rounds, so the shared machine's load hits all alike; a breakdown
+times each part alone. `--long` adds a whole PPO iteration (rollout + 10-epoch update) to give the end-to-end training rate.
 
     python bench/train_throughput.py             # about a minute
     python bench/train_throughput.py --long      # + one PPO iteration of 4,000 steps
@@ -36,7 +37,7 @@ sys.path.insert(0, str(REPO_ROOT))
 RESULTS = REPO_ROOT / "bench" / "results" / "train_throughput.json"
 
 
-def _env(vae, memory, n_envs: int, precision: str, channels_last: bool, seed: int = 0):
+def _env(vae, memory, n_envs: int, precision: str, channels_last: bool, seed: int = 0, lanes: int = 1):
     from mavrl_deploy.learning.encoder import FrozenEncoder
     from sim_bridge.env import EnvConfig, KinematicBatch, MavrlVecEnv, make_map_info
     from sim_bridge.world import generate_world
@@ -44,7 +45,8 @@ def _env(vae, memory, n_envs: int, precision: str, channels_last: bool, seed: in
     cfg = EnvConfig()
     world = generate_world(41, poisson_radius_m=4.0)
     batch = KinematicBatch(n_envs, make_map_info(world, cfg, 41), cfg, seed=seed)
-    return MavrlVecEnv(batch, FrozenEncoder(vae, memory, n_envs, channels_last=channels_last, precision=precision))
+    return MavrlVecEnv(batch, FrozenEncoder(vae, memory, n_envs, channels_last=channels_last, precision=precision),
+                       lanes=lanes)
 
 
 def _steps(env, n: int, rng: np.random.Generator, cpu: list[float] | None = None) -> list[float]:
@@ -67,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=15, help="timed steps per configuration per round")
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (training default 1)")
+    ap.add_argument("--lanes", type=int, default=None, help="env lanes of the chosen configuration (default: training's)")
     ap.add_argument("--long", action="store_true", help="also time one PPO iteration (rollout + update)")
     ap.add_argument("--spin", action="store_true", help="leave OMP_WAIT_POLICY unset (OpenMP's spinning default)")
     args = ap.parse_args(argv)
@@ -74,24 +77,29 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from mavrl_deploy.learning.checkpoint import load_checkpoint, make_random_checkpoint
+    from mavrl_deploy.learning.train_config import TrainConfig
     from mavrl_deploy.records import TRAINING_CAMERA
 
+    lanes = TrainConfig().env_lanes if args.lanes is None else args.lanes
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
         make_random_checkpoint(Path(tmp) / "ck", seed=0)
         vae, memory, _, _ = load_checkpoint(Path(tmp) / "ck")
     rng = np.random.default_rng(0)
-    chosen = _env(vae, memory, args.n_envs, "bf16", True)
+    chosen = _env(vae, memory, args.n_envs, "bf16", True, lanes=lanes)
+    one_lane = _env(vae, memory, args.n_envs, "bf16", True, lanes=1)
     base = _env(copy.deepcopy(vae), memory, args.n_envs, "fp32", False)  # own module: memory formats differ
-    for env in (chosen, base):
+    for env in (chosen, one_lane, base):
         env.reset()
         _steps(env, 3, rng)  # numba / oneDNN warm-up
     t_chosen: list[float] = []
+    t_one: list[float] = []
     t_base: list[float] = []
     c_chosen: list[float] = []
     c_base: list[float] = []
     for _ in range(args.rounds):
         t_chosen += _steps(chosen, args.steps, rng, c_chosen)
+        t_one += _steps(one_lane, args.steps, rng)
         t_base += _steps(base, args.steps, rng, c_base)
     b = args.n_envs
 
@@ -130,6 +138,8 @@ def main(argv: list[str] | None = None) -> int:
         "train_env_steps_per_s": per_s(t_chosen),
         "train_env_steps_per_s_baseline_fp32_nchw": per_s(t_base),
         "train_env_speedup_vs_baseline": per_s(t_chosen) / per_s(t_base),
+        "train_env_steps_per_s_one_lane": per_s(t_one),
+        "train_env_lanes_speedup": per_s(t_chosen) / per_s(t_one),
         # Steps per CPU-second of this process: what the env costs, independent of other processes' load
         # (the wall figure above is what this shared machine gave at the load printed below).
         "train_env_steps_per_cpu_s": b / float(np.median(c_chosen)),
@@ -152,9 +162,10 @@ def main(argv: list[str] | None = None) -> int:
         figures["ppo_iteration_s"] = time.perf_counter() - t
         figures["ppo_train_steps_per_s"] = n_steps * b / figures["ppo_iteration_s"]
     meta = {"omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default (spin)"),
-            "n_envs": b, "torch_threads": args.threads, "steps_per_round": args.steps, "rounds": args.rounds,
-            "load_avg_1min": os.getloadavg()[0], "cpu_count": os.cpu_count(),
-            "chosen": "bf16 autocast + channels_last encoder", "baseline": "fp32 NCHW encoder"}
+            "n_envs": b, "torch_threads": args.threads, "lanes": lanes, "steps_per_round": args.steps,
+            "rounds": args.rounds, "load_avg_1min": os.getloadavg()[0], "cpu_count": os.cpu_count(),
+            "chosen": f"bf16 autocast + channels_last encoder, {lanes} lanes",
+            "baseline": "fp32 NCHW encoder, 1 lane", "one_lane": "the chosen encoder in 1 lane"}
     for k, v in figures.items():
         print(f"{k}={v:.3f}")
     print(f"load_avg_1min={meta['load_avg_1min']:.2f}")

@@ -607,7 +607,7 @@ def _render_level_one(cyl, box, ell, px, py, pz, yaw, fx, fy, cx, cy, far, buf, 
                         seg[k] = t if t < seg[k] else seg[k]
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(cache=True, parallel=True, nogil=True, error_model="numpy")
 def _render_level_batch(cyl, box, ell, pos, yaw, fx, fy, cx, cy, dmin, dmax, noise, fb, baseline_m, subpixel_px,
                         fly_prob, edge_rel, shadows, seed, step, n_chunks, out):
     n, h, w = out.shape

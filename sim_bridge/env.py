@@ -225,19 +225,30 @@ class KinematicBatch:
         sl = slice(None) if idx is None else idx
         return compute_x_t(self.pos[sl], self.vel[sl], self.yaw[sl], self.goal[sl]).astype(np.float32)
 
-    def render(self, idx: np.ndarray | None = None) -> np.ndarray:
-        """(len(idx), 256, 256) uint8 depth images of envs idx, one camera call per world in use."""
+    def render(self, idx: np.ndarray | None = None, first_key: int | None = None) -> np.ndarray:
+        """(len(idx), 256, 256) uint8 depth images of envs idx, one camera call per world in use.
+
+        Camera call g's noise is keyed by first_key + g; None takes the next render_calls keys (and advances
+        it). Parallel renders pass keys reserved with `reserve_render_keys` so the noise stays reproducible."""
         ids = np.arange(self.n) if idx is None else np.asarray(idx, dtype=np.int64)
         out = np.empty((len(ids), 256, 256), dtype=np.uint8)
         groups: dict[int, list[int]] = {}
         for k, i in enumerate(ids):
             groups.setdefault(id(self.env_map[i]), []).append(k)
-        for ks in groups.values():
+        key = self.render_calls if first_key is None else int(first_key)
+        for g, ks in enumerate(groups.values()):
             sel = ids[ks]
             out[ks] = self.render_fn(self.env_map[sel[0]].world, self.pos[sel], self.yaw[sel], seed=self.noise_seed,
-                                     step=self.render_calls)
-            self.render_calls += 1
+                                     step=key + g)
+        if first_key is None:
+            self.render_calls += len(groups)
         return out
+
+    def reserve_render_keys(self, idx: np.ndarray) -> int:
+        """The first of the noise keys a `render(idx, first_key)` will use (one per world among envs idx)."""
+        first = self.render_calls
+        self.render_calls += len({id(self.env_map[i]) for i in np.asarray(idx, dtype=np.int64)})
+        return first
 
     def _collided(self, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
         """Swept collision of the drone's disc along p0 -> p1. The signed distance is 1-Lipschitz, so a step
@@ -329,9 +340,16 @@ class MavrlVecEnv(VecEnv):
     exceed / timeout), path length and TRAV for the evaluation and the training curves.
     """
 
-    def __init__(self, batch: KinematicBatch, encoder: Any):
+    def __init__(self, batch: KinematicBatch, encoder: Any, lanes: int = 1):
+        """lanes: threads that each render and encode a share of the batch. numba's camera kernel and torch's
+        ops release the GIL, so on a 2-core machine two lanes keep both cores busy (bench/train_throughput.py
+        measures it); each lane renders single-threaded and torch should run 1 thread per op (torch_threads)."""
+        if lanes < 1:
+            raise ValueError(f"MavrlVecEnv: lanes must be >= 1, got {lanes}")
         self.batch = batch
         self.encoder = encoder
+        self.lanes = int(lanes)
+        self._pool = None
         obs_space = spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
         act_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
         super().__init__(batch.n, obs_space, act_space)
@@ -339,10 +357,36 @@ class MavrlVecEnv(VecEnv):
         self.last_images: np.ndarray | None = None  # the images behind the last observation (for collection)
         self.last_x_t: np.ndarray | None = None
 
-    def _observe(self, idx: np.ndarray | None, x_t: np.ndarray) -> np.ndarray:
-        images = self.batch.render(idx)
-        z = self.encoder(images, x_t, idx)
-        return np.concatenate([z, x_t], axis=1), images
+    def _observe(self, idx: np.ndarray | None, x_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ids = np.arange(self.num_envs) if idx is None else np.asarray(idx, dtype=np.int64)
+        if self.lanes == 1 or len(ids) < 2 * self.lanes:
+            images = self.batch.render(idx)
+            z = self.encoder(images, x_t, idx)
+            return np.concatenate([z, x_t], axis=1), images
+        import numba
+
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(self.lanes - 1, thread_name_prefix="mavrl-env-lane",
+                                            initializer=numba.set_num_threads, initargs=(1,))
+        parts = np.array_split(np.arange(len(ids)), self.lanes)
+        keys = [self.batch.reserve_render_keys(ids[p]) for p in parts]   # in lane order: reproducible noise
+
+        def lane(k: int) -> tuple[np.ndarray, np.ndarray]:
+            sel = ids[parts[k]]
+            images = self.batch.render(sel, first_key=keys[k])
+            return self.encoder(images, x_t[parts[k]], sel), images
+
+        futures = [self._pool.submit(lane, k) for k in range(1, self.lanes)]
+        threads = numba.get_num_threads()
+        numba.set_num_threads(1)   # this thread is a lane too (thread-local setting)
+        try:
+            results = [lane(0)] + [f.result() for f in futures]
+        finally:
+            numba.set_num_threads(threads)
+        z = np.concatenate([r[0] for r in results])
+        return np.concatenate([z, x_t], axis=1), np.concatenate([r[1] for r in results])
 
     def reset(self) -> np.ndarray:
         self.batch.reset_envs(np.arange(self.num_envs))
@@ -387,7 +431,9 @@ class MavrlVecEnv(VecEnv):
         return obs, res["reward"], done, infos
 
     def close(self) -> None:
-        return None
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     # VecEnv plumbing: one batched simulator, no sub-env objects.
     def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:

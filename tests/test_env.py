@@ -149,3 +149,52 @@ def test_vecenv_observation_reset_and_terminal_info(tmp_path):
     np.testing.assert_allclose(obs[:, :256], z, rtol=1e-5, atol=1e-6)
     with torch.inference_mode():
         assert not np.allclose(info["terminal_observation"][:256], z[-1])
+
+
+def _lane_env(vae, memory, world, cfg, lanes: int, noise: str):
+    from mavrl_deploy.depth import preprocess_depth_batch
+    from mavrl_deploy.learning.encoder import FrozenEncoder
+    from mavrl_deploy.records import TRAINING_CAMERA
+    from sim_bridge.camera import render_training_batch
+
+    def render(world, pos, yaw, seed=0, step=0):
+        return preprocess_depth_batch(render_training_batch(world, pos, yaw, noise=noise, seed=seed, step=step),
+                                      TRAINING_CAMERA)
+
+    batch = KinematicBatch(6, make_map_info(world, cfg, 12), cfg, seed=3, render_fn=render)
+    return MavrlVecEnv(batch, FrozenEncoder(vae, memory, 6), lanes=lanes)
+
+
+def test_lanes_give_the_one_lane_observations_and_reproducible_noise(tmp_path):
+    """Two lanes (threads that each render + encode half the batch) compute the same thing as one: without camera
+    noise the observations match one lane's; with it, two runs of the same seed match each other exactly."""
+    from mavrl_deploy.learning.checkpoint import load_checkpoint, make_random_checkpoint
+
+    make_random_checkpoint(tmp_path / "ck", seed=2)
+    vae, memory, _, _ = load_checkpoint(tmp_path / "ck")
+    world = generate_world(12, poisson_radius_m=6.0)
+    cfg = EnvConfig(max_episode_s=0.4)   # episodes end and reset inside the run: the reset path is split too
+    act = np.tile(np.array([[0.5, 0.1, 0.0, 0.2]], dtype=np.float32), (6, 1))
+
+    def run(lanes: int, noise: str) -> list[np.ndarray]:
+        env = _lane_env(vae, memory, world, cfg, lanes, noise)
+        out = [env.reset()]
+        for _ in range(7):
+            obs, _, done, _ = env.step(act)
+            out.append(obs)
+        env.close()
+        return out
+
+    for a, b in zip(run(1, "off"), run(2, "off"), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    noisy = run(2, "parametric")
+    for a, b in zip(noisy, run(2, "parametric"), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert not np.allclose(noisy[3], run(1, "off")[3])   # the noise is there
+
+
+def test_lanes_must_be_positive():
+    world = generate_world(12, poisson_radius_m=6.0)
+    batch = KinematicBatch(2, make_map_info(world, EnvConfig(), 12), EnvConfig(), seed=0)
+    with pytest.raises(ValueError, match="lanes must be >= 1"):
+        MavrlVecEnv(batch, None, lanes=0)

@@ -72,7 +72,7 @@ def _flight(flight_models, world, tmp_path, cfg, stop_after_s: float | None):
     return f, state
 
 
-def _rate_setpoints_between(log_path, t0: float, t1: float) -> int:
+def _mpc_setpoints_between(log_path, t0: float, t1: float) -> int:
     with FlightLogReader(log_path) as reader:
         return sum(1 for m in reader.messages(["/setpoint"])
                    if m.payload["kind"] in MPC_SETPOINT_KINDS and t0 < m.payload["t_s"] < t1)
@@ -89,10 +89,10 @@ def test_starved_loop_holds_position_then_resumes_and_arrives(flight_models, emp
     starved, recovered = ev["loop_starved"], ev["loop_recovered"]
     assert "overruns in" in starved.reason and "max" in starved.reason and "position control" in starved.reason
     assert recovered.t_s - starved.t_s >= cfg.flight.starve_recover_s
-    # While starved the loop flew on position setpoints only (no body rates from a stale loop) ...
-    assert _rate_setpoints_between(f.log_path, starved.t_s + 0.05, recovered.t_s - 0.05) == 0
-    # ... and the policy flew again after it (rate setpoints until the goal).
-    assert _rate_setpoints_between(f.log_path, recovered.t_s, ev["goal_reached"].t_s) > 50
+    # While starved the loop flew on position setpoints only (no MPC setpoints from a stale loop) ...
+    assert _mpc_setpoints_between(f.log_path, starved.t_s + 0.05, recovered.t_s - 0.05) == 0
+    # ... and the policy flew again after it (MPC setpoints until the goal).
+    assert _mpc_setpoints_between(f.log_path, recovered.t_s, ev["goal_reached"].t_s) > 50
     assert r.stats["starvations"] == 1 and r.stats["starved_ticks"] > 0
     assert {"loop_starved", "loop_recovered"} <= set(logged_codes(f))
     assert_safe_end(f, "landed")

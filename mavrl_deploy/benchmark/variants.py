@@ -187,7 +187,8 @@ def finetune_ppo(run_dir: Path, variant: str, model_torch: Path, source_run: Pat
                                                 v_desire_m_s=v_desire_m_s, lambda_v=lambda_v)
     else:
         batch = KinematicBatch(pc.n_envs, first, env_cfg, seed=seed + start_steps)
-    env = MavrlVecEnv(batch, FrozenEncoder(vae, memory, pc.n_envs, precision=train_cfg.encoder_precision))
+    env = MavrlVecEnv(batch, FrozenEncoder(vae, memory, pc.n_envs, precision=train_cfg.encoder_precision),
+                      lanes=train_cfg.env_lanes)
     lr = _lr_schedule(pc.learning_rate, pc.total_steps, start_steps, steps)
     model = PPO(MavrlActorCriticPolicy, env, learning_rate=lr, n_steps=pc.n_steps, batch_size=pc.batch_size,
                 n_epochs=pc.n_epochs, gamma=pc.gamma, gae_lambda=pc.gae_lambda, clip_range=pc.clip_range, vf_coef=pc.vf_coef,

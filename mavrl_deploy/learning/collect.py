@@ -57,7 +57,8 @@ def run_collect(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> dict[s
             continue
         m = maps.make_map(base + k, float(radii[k]), env_cfg, map_id=base + k)
         if env is None:
-            env = make_vec_env(vae, memory, m, cc.n_envs, cfg.seed + 7, env_cfg, precision=cfg.encoder_precision)
+            env = make_vec_env(vae, memory, m, cc.n_envs, cfg.seed + 7, env_cfg, precision=cfg.encoder_precision,
+                               lanes=cfg.env_lanes)
             model = PPO.load(policy_zip, env=env, device="cpu")
         env.batch.set_world(m)
         obs = env.reset()

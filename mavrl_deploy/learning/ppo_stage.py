@@ -41,10 +41,10 @@ CURVE_KEYS = ["ep_return_mean", "success_rate", "collision_rate", "timeout_rate"
 
 
 def make_vec_env(vae: VAE, memory: MemoryLSTM, first_map: MapInfo, n_envs: int, seed: int,
-                 env_cfg: EnvConfig | None = None, precision: str = "fp32") -> MavrlVecEnv:
+                 env_cfg: EnvConfig | None = None, precision: str = "fp32", lanes: int = 1) -> MavrlVecEnv:
     """The training VecEnv: KinematicBatch (numpy) + FrozenEncoder (torch), observation [z_t, x_t]."""
     batch = KinematicBatch(n_envs, first_map, env_cfg or EnvConfig(), seed=seed)
-    return MavrlVecEnv(batch, FrozenEncoder(vae, memory, n_envs, precision=precision))
+    return MavrlVecEnv(batch, FrozenEncoder(vae, memory, n_envs, precision=precision), lanes=lanes)
 
 
 def linear_schedule(lr: float):
@@ -179,7 +179,7 @@ def run_ppo_stage(run_dir: Path, cfg: TrainConfig, stage: str, resume: bool = Fa
     lr = linear_schedule(pc.learning_rate)
     done_steps = int(read_json(stage_dir / "state.json", {}).get("num_timesteps", 0)) if zip_path.exists() else 0
     env = make_vec_env(vae, memory, schedule.get(done_steps // steps_per_iter), pc.n_envs, cfg.seed + done_steps,
-                       env_cfg, precision=cfg.encoder_precision)
+                       env_cfg, precision=cfg.encoder_precision, lanes=cfg.env_lanes)
     if zip_path.exists():
         model = PPO.load(zip_path, env=env, device="cpu", custom_objects={"learning_rate": lr})
         LOG.info("%s: resumed from %s at %d steps", stage, zip_path, model.num_timesteps)

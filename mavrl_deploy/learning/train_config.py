@@ -93,6 +93,7 @@ class TrainConfig:
     seed: int = 0
     torch_threads: int = 1  # on this shared 2-core machine 1 thread beats 2 (oversubscription stalls the latter)
     encoder_precision: str = "bf16"  # the frozen encoder in the training env: "fp32" or "bf16" (FrozenEncoder)
+    env_lanes: int = 2  # threads that each render + encode a share of the batch (MavrlVecEnv): one per core
     ppo_free: PPOConfig = field(default_factory=lambda: PPOConfig(total_steps=200_000, obstacle_free=True, warmup_iters=0))
     collect: CollectConfig = field(default_factory=CollectConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
