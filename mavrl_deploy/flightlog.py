@@ -64,9 +64,9 @@ NOMINAL_EVENT_CODES = frozenset({"preflight_ok", "armed", "takeoff_done", "goal_
                                  "landed", "recovered"})
 # foxglove.Log levels.
 LOG_INFO, LOG_WARNING, LOG_ERROR = 2, 3, 4
-# The reader refuses chunks that claim more than this (our writer's chunks are <= 64 MiB).
 # /setpoint kinds that carry the MPC's command (rates + thrust; "attitude" also the attitude target it went out as)
 MPC_SETPOINT_KINDS = ("rates", "attitude")
+# The reader refuses chunks that claim more than this (our writer's chunks are <= 64 MiB).
 MAX_CHUNK_BYTES = 1 << 30
 # Give the writer thread this long to drain and finish the file on close().
 CLOSE_TIMEOUT_S = 10.0

@@ -370,6 +370,31 @@ def test_link_streams_setpoints_in_frd_and_ned(port):
         link.close()
 
 
+def test_link_sends_attitude_targets_as_frd_to_ned_with_the_rates_ignored(port):
+    from mavrl_deploy import frames
+
+    ap = ScriptedAutopilot(port)
+    link = _link(port)
+    ap.start()
+    try:
+        link.wait_heartbeat()
+        # ENU/FLU: facing north (yaw +90 deg from east), nose 0.2 rad down = NED/FRD: yaw 0 (north), pitch -0.2.
+        q_enu_flu = frames.quat_from_euler_zyx(0.0, 0.2, math.pi / 2)
+        assert link.send_attitude_thrust(q_enu_flu, 0.6)
+        assert not link.send_attitude_thrust(np.array([np.nan, 0.0, 0.0, 0.0]), 0.5)
+        assert not link.send_attitude_thrust(np.array([2.0, 0.0, 0.0, 0.0]), 0.5)     # not a unit quaternion
+        assert not link.send_attitude_thrust(q_enu_flu, math.nan)
+        assert link.stats.nonfinite_setpoints == 3
+        _poll_for(link, 1.0, until=lambda: len(ap.messages("SET_ATTITUDE_TARGET")) >= 1)
+        (a,) = ap.messages("SET_ATTITUDE_TARGET")
+        assert a.type_mask == 7 and a.thrust == pytest.approx(0.6)
+        roll, pitch, yaw = frames.quat_to_euler_zyx(np.array(a.q))
+        assert (roll, pitch, yaw) == pytest.approx((0.0, -0.2, 0.0), abs=1e-6)
+    finally:
+        ap.stop()
+        link.close()
+
+
 def test_link_ignores_foreign_systems_and_survives_random_bytes(port):
     ap = ScriptedAutopilot(port)
     intruder = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=77, source_component=1)
