@@ -10,6 +10,8 @@ learning-rate schedule (1e-4 decaying linearly to 0 at the run's total steps):
 - current-only: stage 4 again with recon terms (0, 1, 0) on the shipped run's collected depth sequences (read
   only; the latents of the frozen VAE are reused when its weights match), then PPO fine-tuning of the shipped
   policy on the new latent.
+- continued: the same PPO fine-tuning with nothing changed (reward, latent): the control that gives the shipped
+  model the variants' extra steps, so a difference is the variant's and not the budget's.
 
 The critic of the shipped model is not part of its checkpoint (policy.pt is the deterministic actor); the
 value network and log std come from the shipped run's SB3 file (stage5_ppo/ppo.zip, read only), so both
@@ -33,7 +35,7 @@ import numpy as np
 
 from sim_bridge.env import RUNNING, EnvConfig, KinematicBatch, MapInfo
 
-VARIANTS = ("fixed-speed", "current-only")
+VARIANTS = ("fixed-speed", "current-only", "continued")
 DEFAULT_V_DESIRE_M_S = 1.7  # about the shipped model's mean speed on the benchmark's dense groups (matched mean speed)
 DEFAULT_LAMBDA_V_FIXED = -0.05  # per step and m/s of speed error: 25x |lambda_b|, far below r_collision = -2
 CURRENT_ONLY_TERMS = (False, True, False)

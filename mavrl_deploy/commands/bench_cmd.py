@@ -22,7 +22,7 @@ autopilot and dynamics) in lockstep on a virtual clock, the FlightLoop of `mavrl
 Stacks: --model (default models/default), the variants found in runs/bench_*/model (fixed_speed,
 current_only, default_continued), and the reactive planner (motion primitives on the same depth, same MPC).
 
---train-variant {fixed-speed,current-only} instead fine-tunes a baseline from --model's torch weights into
+--train-variant {fixed-speed,current-only,continued} instead fine-tunes a baseline from --model's torch weights into
 --run-dir (see mavrl_deploy/benchmark/variants.py); export it with
 `mavrl export --checkpoint RUN_DIR/stage5_ppo/ckpt --out RUN_DIR/model`.
 """
@@ -57,7 +57,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--merge", nargs="+", default=None, metavar="DIR",
                    help="instead of flying: merge earlier runs of the same maps and trials (other stacks) into --out")
     t = p.add_argument_group("training a baseline variant (--train-variant)")
-    t.add_argument("--train-variant", choices=("fixed-speed", "current-only"), default=None,
+    t.add_argument("--train-variant", choices=("fixed-speed", "current-only", "continued"), default=None,
                    help="fine-tune this variant from --model's torch weights instead of benchmarking")
     t.add_argument("--run-dir", default=None, metavar="DIR", help="variant run folder (default runs/bench_VARIANT)")
     t.add_argument("--source-run", default="runs/default", metavar="DIR",

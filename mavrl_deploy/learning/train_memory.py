@@ -256,7 +256,7 @@ def run_train_memory(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> d
     LOG.info("memory: done (%s) after %d batches; Table II (held-out, %d targets):\n%s", stop_reason, st["batches"],
              final["n_targets"], "\n".join(line for line in lines if line.startswith("|")))
     for line in lines:
-        if "=" in line:
+        if not line.startswith("|"):   # the name=value figures ("not trained (lambda = 0)" rows hold a "=" too)
             print(line)
     summary = {"batches": st["batches"], "best_val_loss": st["best_val"], "table2": final["table"], "stop": stop_reason}
     mark_done(out, summary)
