@@ -14,9 +14,9 @@ class FrozenEncoder:
 
     Runs under torch.inference_mode with channels_last convolutions; precision="bf16" runs the convolutions
     under bf16 autocast (oneDNN uses AMX / AVX512-BF16 where the CPU has them); the LSTM always runs in fp32.
-    bench/train_throughput.py on this machine: ~0.6 CPU ms per frame (bf16 after an fp32 first conv, channels_last)
-    against ~1.1-1.5 (fp32, NCHW). bf16 moves mu by ~5e-3 relative, far below PPO's exploration noise; evaluation
-    and export use fp32. The encoder uses mu, not a sample, as at deployment.
+    bench/train_throughput.py on this machine: 0.77-0.83 CPU ms per frame with the LSTM (bf16 after an fp32 first
+    conv, channels_last) against 1.35-1.47 (fp32, NCHW). bf16 moves mu by ~5e-3 relative, far below PPO's
+    exploration noise; evaluation and export use fp32. The encoder uses mu, not a sample, as at deployment.
     """
 
     def __init__(self, vae: VAE, memory: MemoryLSTM, n_envs: int, channels_last: bool = True, precision: str = "fp32"):
@@ -52,8 +52,8 @@ class FrozenEncoder:
             if self.precision == "bf16":
                 if img.dim() != 4 or tuple(img.shape[1:]) != (1, IMAGE_SIZE_PX, IMAGE_SIZE_PX):
                     raise ValueError(f"FrozenEncoder: images {tuple(images_u8.shape)}; expected (B, 256, 256) uint8")
-                # The first conv (one input channel) stays fp32: oneDNN's bf16 kernel is slower there (0.63 against
-                # 0.82 ms per frame for the whole encoder on this machine, the same ~5e-3 relative error).
+                # The first conv (one input channel) stays fp32: oneDNN's bf16 kernel is slower there (whole encoder
+                # 0.66 against 0.73-0.76 ms per frame on this machine, interleaved; the same ~5e-3 relative error).
                 h = self.vae.encoder[:2](img)
                 with torch.autocast("cpu", dtype=torch.bfloat16):
                     mu = self.vae.fc_mu(self.vae.encoder[2:](h).flatten(1))
