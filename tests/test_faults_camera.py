@@ -76,7 +76,7 @@ class GarbageDepth:
         return self._out
 
     def close(self) -> None:
-        pass
+        """Nothing to release: the lockstep sim owns the camera this wraps."""
 
 
 def test_each_kind_of_garbage_brakes_with_its_reason_then_recovers_and_arrives(flight_models, empty_world, tmp_path):

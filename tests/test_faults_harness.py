@@ -114,7 +114,7 @@ class UdpRelay:
                 try:
                     tx.sendto(data, dest())
                 except OSError:
-                    pass
+                    pass   # a full or closed socket drops the datagram, as UDP itself would
 
     def _rewrite(self, data: bytes, rewrite, direction: str) -> bytes:
         """Re-pack each message `rewrite` changed with its sender's ids and sequence number (unsigned links only)."""

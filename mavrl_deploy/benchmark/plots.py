@@ -89,23 +89,12 @@ def plot_pareto(summary: dict[str, Any], path: Path, mode: str) -> None:
     plt.close(fig)
 
 
-def _draw_world(ax, world) -> None:
-    from matplotlib.patches import Circle, Ellipse, Polygon
-
-    for x, y, r, _h in world.cylinders_m:
-        ax.add_patch(Circle((x, y), r, color="saddlebrown"))
-    for cx, cy, _cz, rx, ry, _rz in world.ellipsoids_m:
-        ax.add_patch(Ellipse((cx, cy), 2 * rx, 2 * ry, color="forestgreen", alpha=0.8))
-    for cx, cy, _cz, hx, hy, _hz, yaw in world.boxes_m:
-        c, s = math.cos(yaw), math.sin(yaw)
-        ax.add_patch(Polygon([(cx + c * sx * hx - s * sy * hy, cy + s * sx * hx + c * sy * hy)
-                              for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))], color="slategray"))
-
-
 def plot_trial_paths(world, results: list, path: Path, title: str) -> None:
     """One panel per stack: the trial's path over the map coloured by horizontal speed, start, goal, outcome."""
     plt = _plt()
     from matplotlib.collections import LineCollection
+
+    from mavrl_deploy.dryrun import draw_world
 
     n = len(results)
     fig, axes = plt.subplots(1, n, figsize=(3.6 * n + 1.0, 4.8), squeeze=False)
@@ -113,7 +102,7 @@ def plot_trial_paths(world, results: list, path: Path, title: str) -> None:
     vmax = max([float(np.nanmax(r.speed_m_s)) for r in results if r.speed_m_s is not None and len(r.speed_m_s)] + [1.0])
     lc = None
     for ax, r in zip(axes[0], results, strict=True):
-        _draw_world(ax, world)
+        draw_world(ax, world)
         p = r.trajectory_enu_m
         if p is not None and len(p) > 1:
             segs = np.stack([p[:-1, :2], p[1:, :2]], axis=1)

@@ -51,13 +51,11 @@ import torch.nn.functional as F
 from mavrl_deploy.learning.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from mavrl_deploy.learning.memory import MemoryLSTM
 from mavrl_deploy.learning.runio import append_csv, plot_curves, read_json, write_json
-from mavrl_deploy.learning.train_memory import TERM_NAMES, run_lstm, valid_targets
+from mavrl_deploy.learning.train_memory import TERM_NAMES, recon_loss, run_lstm, valid_targets
 from mavrl_deploy.learning.vae import VAE, vae_loss
 
 TORCH_FILES = ("vae.pt", "memory.pt", "policy.pt", "config.json")
 FORMAT = "mavrl-finetune-v1"
-# Decoder forward/backward of the LSTM loss under bf16 autocast, as stage 4 does (train_memory: 1.8x on AMX CPUs).
-DECODER_AUTOCAST = torch.bfloat16
 
 
 class FinetuneError(ValueError):
@@ -656,13 +654,7 @@ def finetune_memory(memory: MemoryLSTM, vae: VAE, train: Packed, val: Packed, cf
         zt = run_lstm(memory, z, x, starts)
         rec_lat = memory.reconstruct_latents(zt[bi_t, ti_t])
         glob = train.offsets[flights[np.asarray(bi)]] + np.asarray(ti)
-        loss = torch.zeros(())
-        for i, on in enumerate(terms):
-            if on:
-                target = _imgs(train.images, glob + (i - 1) * horizon)
-                with torch.autocast("cpu", dtype=DECODER_AUTOCAST):
-                    pred = vae.decode(rec_lat[:, i])
-                loss = loss + F.mse_loss(pred.float(), target)
+        loss = recon_loss(vae, rec_lat, terms, lambda i, g=glob: _imgs(train.images, g + (i - 1) * horizon))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(memory.parameters(), 1.0)

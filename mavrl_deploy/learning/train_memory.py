@@ -130,6 +130,18 @@ def evaluate_memory(memory: MemoryLSTM, vae: VAE, data: dict[str, np.ndarray], l
     return {"loss": loss, "table": table, "n_targets": int(len(bi))}
 
 
+def recon_loss(vae, rec_lat: torch.Tensor, recon_terms, target_for) -> torch.Tensor:
+    """Eq. 2's training loss: over the enabled terms i (0 past, 1 current, 2 future), the MSE between the decoded
+    reconstruction rec_lat[:, i] (bf16 decoder, TRAIN_DECODER_AUTOCAST) and target_for(i), the images in [0, 1]."""
+    loss = torch.zeros(())
+    for i, on in enumerate(recon_terms):
+        if on:
+            with torch.autocast("cpu", dtype=TRAIN_DECODER_AUTOCAST):
+                pred = vae.decode(rec_lat[:, i])
+            loss = loss + F.mse_loss(pred.float(), target_for(i))
+    return loss
+
+
 def format_table2(table: dict[str, tuple[float, float]], horizon: int) -> list[str]:
     """The paper's Table II row for this configuration, and one name=value line per term."""
     label = {"past": f"I_t-{horizon}", "current": "I_t", "future": f"I_t+{horizon}"}
@@ -209,13 +221,8 @@ def run_train_memory(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> d
         r = torch.from_numpy(rows)
         z = run_lstm(memory, lat_t[r], x_t[r], starts_t[r])
         rec_lat = memory.reconstruct_latents(z[torch.from_numpy(bi), torch.from_numpy(ti)])
-        loss = torch.zeros(())
-        for i, on in enumerate(mc.recon_terms):
-            if on:
-                target = _term_images(train["images"], rows, bi, ti, (i - 1) * mc.horizon_steps)
-                with torch.autocast("cpu", dtype=TRAIN_DECODER_AUTOCAST):
-                    pred = vae.decode(rec_lat[:, i])
-                loss = loss + F.mse_loss(pred.float(), target)
+        loss = recon_loss(vae, rec_lat, mc.recon_terms,
+                          lambda i, r=rows, b=bi, t=ti: _term_images(train["images"], r, b, t, (i - 1) * mc.horizon_steps))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(memory.parameters(), 1.0)
