@@ -1,10 +1,14 @@
 """Issue 10's acceptance, end to end: record flights in a shifted sim domain, fine-tune the encoder, compare errors and flights.
 
-The shifted domain: the D435i in its 424x240 @ 15 fps depth mode with the sim camera's SGM stereo
-(`[sim] depth_noise = "sgm"`: OpenCV's semi-global matcher on rendered IR pairs, sim_bridge/stereo.py), while
-the shipped model was trained on the parametric error model at the 256x256 training camera. Every flight is
-the flight daemon's own loop against the in-process lockstep sim (`mavrl_deploy.dryrun.fly_lockstep`: MAVLink
-over UDP, MPC, supervisor, MCAP log), so the logs are what `mavrl fly` / `mavrl dry-run` write.
+Two shifted domains (--domain), both with the D435i in its 424x240 @ 15 fps depth mode while the shipped model
+was trained on the parametric error model at the 256x256 training camera:
+- "hall" (default): the paper's real-world case, a background standing close behind the obstacles (section V):
+  every forest map walled in as an indoor arena (`sim_bridge.world.enclose_in_hall`: walls 6 m either side of
+  the start-goal line, 2 m behind the goal, 3 m behind the start), depth from the parametric error model;
+- "sgm": the forest maps as in training, depth from the sim camera's SGM stereo (`[sim] depth_noise = "sgm"`:
+  OpenCV's semi-global matcher on rendered IR pairs, sim_bridge/stereo.py), ~10x slower to fly.
+Every flight is the flight daemon's own loop against the in-process lockstep sim (`mavrl_deploy.dryrun.fly_lockstep`:
+MAVLink over UDP, MPC, supervisor, MCAP log), so the logs are what `mavrl fly` / `mavrl dry-run` write.
 
 1. record: the parent model flies seeded maps (seeds from --train-seed-base, Poisson radius --train-radius,
    sparser than the evaluation maps so that flights last) in the shifted domain until --log-minutes of flight
@@ -14,13 +18,14 @@ over UDP, MPC, supervisor, MCAP log), so the logs are what `mavrl fly` / `mavrl 
 3. fly: the parent and the fine-tuned model on the same --eval-maps maps (seeds from --eval-seed-base,
    Poisson radius 4-5 m as bench/dry_run_success.py, none of them a recording map) in the shifted domain.
 
-Figures (name=value, also in bench/results/finetune_domain_shift.json): finetune_current_err_before= / _after= /
-_drop_pct= (target >= 20), finetune_past_err_*, finetune_minutes= (reading + both stages, CPU), logged_minutes=
-(flight logs), logged_policy_minutes= (of which policy ticks),
+Figures (name=value, also in bench/results/finetune_domain_shift_DOMAIN.json): finetune_current_err_before= /
+_after= / _drop_pct= (target >= 20), finetune_past_err_*, finetune_minutes= (reading + both stages, CPU),
+logged_minutes= (flight logs), logged_policy_minutes= (of which policy ticks),
 dryrun_success_parent=K/N, dryrun_success_finetuned=K/N, dryrun_mean_speed_parent_m_s= / _finetuned_m_s=.
-A flight takes ~1-2 min of wall time here (lockstep, SGM); the default run (8 + 2 x 5 flights) ~30-40 minutes.
+A hall flight takes ~20-80 s of wall time here, an SGM one ~1-10 min; the hall run with 10 evaluation maps
+(7 + 2 x 10 flights, 2 workers) ~35 minutes.
 
-    python bench/finetune_domain_shift.py [--out runs/finetune_shift] [--eval-maps 5] [--workers 2]
+    python bench/finetune_domain_shift.py [--domain hall|sgm] [--out runs/finetune_shift] [--eval-maps 5] [--workers 2]
 """
 
 from __future__ import annotations
@@ -39,13 +44,16 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
-RESULTS = REPO_ROOT / "bench" / "results" / "finetune_domain_shift.json"
+RESULTS_DIR = REPO_ROOT / "bench" / "results"
 SHIFT_CAMERA_WIDTH_PX = 424    # D435i depth mode 424x240 (the 848x480 intrinsics halved)
-SHIFT_CAMERA_FPS = 15.0        # a D435i depth rate; 15 SGM frames per sim second keep a flight near 1-2 min here
+SHIFT_CAMERA_FPS = 15.0        # a D435i depth rate; 15 frames per sim second keep an SGM flight near 1-2 min here
+HALL_HALF_WIDTH_M = 6.0        # the hall domain's side walls, either side of the start-goal line
+DOMAINS = {"hall": "forest maps walled in as an indoor arena (walls 6 m either side, 2 m behind the goal), parametric noise",
+           "sgm": "forest maps as in training, SGM stereo depth"}
 
 
-def shifted_config():
-    """calibration/sim.toml with the D435i at 424x240 @ 15 fps and SGM stereo depth."""
+def shifted_config(domain: str):
+    """calibration/sim.toml with the D435i at 424x240 @ 15 fps; SGM stereo depth in the "sgm" domain."""
     from mavrl_deploy.config import load_sim_config
 
     cfg = load_sim_config()
@@ -53,12 +61,20 @@ def shifted_config():
     cam = dataclasses.replace(cfg.camera, width_px=SHIFT_CAMERA_WIDTH_PX, height_px=round(cfg.camera.height_px * s),
                               fx_px=cfg.camera.fx_px * s, fy_px=cfg.camera.fy_px * s, cx_px=cfg.camera.cx_px * s,
                               cy_px=cfg.camera.cy_px * s, fps_hz=SHIFT_CAMERA_FPS)
-    return dataclasses.replace(cfg, camera=cam, sim=dataclasses.replace(cfg.sim, depth_noise="sgm"))
+    noise = "sgm" if domain == "sgm" else cfg.sim.depth_noise
+    return dataclasses.replace(cfg, camera=cam, sim=dataclasses.replace(cfg.sim, depth_noise=noise))
 
 
-def fly_one(job: tuple[str, int, float, str]) -> dict:
-    """One lockstep mission (model, map seed, Poisson radius, log path) -> summary dict; cached next to the log."""
-    model_dir, seed, radius, log_path = job
+def shifted_world(domain: str, seed: int, radius: float):
+    from sim_bridge.world import enclose_in_hall, generate_world
+
+    world = generate_world(seed, poisson_radius_m=radius)
+    return enclose_in_hall(world, half_width_m=HALL_HALF_WIDTH_M) if domain == "hall" else world
+
+
+def fly_one(job: tuple[str, int, float, str, str]) -> dict:
+    """One lockstep mission (model, map seed, Poisson radius, log path, domain) -> summary dict; cached next to the log."""
+    model_dir, seed, radius, log_path, domain = job
     out = Path(log_path)
     done = out.with_suffix(".json")
     if done.is_file() and out.is_file():
@@ -68,10 +84,9 @@ def fly_one(job: tuple[str, int, float, str]) -> dict:
     torch.set_num_threads(1)
     from mavrl_deploy.dryrun import fly_lockstep, load_policy_and_mpc, summarize
     from mavrl_deploy.flightlog import FlightLogReader
-    from sim_bridge.world import generate_world
 
-    cfg = shifted_config()
-    world = generate_world(seed, poisson_radius_m=radius)
+    cfg = shifted_config(domain)
+    world = shifted_world(domain, seed, radius)
     policy, mpc = load_policy_and_mpc(cfg, model_dir)
     t0 = time.monotonic()
     f = fly_lockstep(cfg, world, np.asarray(world.goal_enu_m), policy, mpc, out, max_sim_s=cfg.flight.mission_timeout_s + 30)
@@ -112,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train-radius", nargs=2, type=float, default=(7.0, 10.0), metavar=("LO", "HI"),
                     help="Poisson radius of the recording maps (default 7 10: the parent survives long enough there "
                          "to log whole flights; in 4-5 m maps it often collides within seconds in this domain)")
+    ap.add_argument("--domain", choices=sorted(DOMAINS), default="hall",
+                    help="the shift: " + "; ".join(f"{k}: {v}" for k, v in DOMAINS.items()) + " (default hall)")
     ap.add_argument("--workers", type=int, default=3, help="flights in parallel (processes)")
     ap.add_argument("--vae-minutes", type=float, default=None, help="stage 1 budget (default FinetuneConfig's)")
     ap.add_argument("--memory-minutes", type=float, default=None, help="stage 2 budget (default FinetuneConfig's)")
@@ -133,12 +150,15 @@ def main(argv: list[str] | None = None) -> int:
     pool = ctx.Pool(args.workers) if args.workers > 1 else None
     try:
         eval_jobs = [(str(model), args.eval_seed_base + i, lo + (hi - lo) * (i + 0.5) / args.eval_maps,
-                      str(out / "eval" / f"parent_seed{args.eval_seed_base + i}.mcap")) for i in range(args.eval_maps)]
+                      str(out / "eval" / f"parent_seed{args.eval_seed_base + i}.mcap"), args.domain)
+                     for i in range(args.eval_maps)]
         # 1. record (and, in the same pool, the parent's evaluation flights)
-        print(f"recording >= {args.log_minutes:g} min of flight logs in the shifted domain (SGM, 424x240 @ 15 fps)", flush=True)
+        print(f"recording >= {args.log_minutes:g} min of flight logs in the shifted domain ({args.domain}: "
+              f"{DOMAINS[args.domain]}; 424x240 @ 15 fps)", flush=True)
         tlo, thi = args.train_radius
         train_jobs = [(str(model), args.train_seed_base + j, tlo + (thi - tlo) * ((j * 0.618) % 1.0),
-                       str(out / "logs" / f"train_seed{args.train_seed_base + j}.mcap")) for j in range(args.train_maps)]
+                       str(out / "logs" / f"train_seed{args.train_seed_base + j}.mcap"), args.domain)
+                      for j in range(args.train_maps)]
         # A recording flight lasts ~45 s of sim time (take-off, ~30 m, landing) when it does not collide.
         n_first = max(1, min(args.train_maps, math.ceil(args.log_minutes * 60.0 / 45.0)))
         res = fly_all(pool, train_jobs[:n_first] + eval_jobs)
@@ -163,8 +183,8 @@ def main(argv: list[str] | None = None) -> int:
                               resume=(out / "finetune_run" / "finetune_state.json").is_file(), progress=False)
         export_s = time.monotonic() - t0 - report.minutes * 60.0
         # 3. fly the fine-tuned model on the same maps
-        tuned_runs = fly_all(pool, [(str(tuned), s, r, str(out / "eval" / f"finetuned_seed{s}.mcap"))
-                                    for _m, s, r, _p in eval_jobs])
+        tuned_runs = fly_all(pool, [(str(tuned), s, r, str(out / "eval" / f"finetuned_seed{s}.mcap"), d)
+                                    for _m, s, r, _p, d in eval_jobs])
     finally:
         if pool is not None:
             pool.close()
@@ -182,10 +202,12 @@ def main(argv: list[str] | None = None) -> int:
                     "dryrun_mean_speed_parent_m_s": vp, "dryrun_mean_speed_finetuned_m_s": vf})
     for name, value in figures.items():
         print(f"{name}={value:.3f}" if isinstance(value, float) else f"{name}={value}")
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"figures": figures, "model": str(model), "finetuned": str(tuned),
-                                   "domain": {"camera": f"{SHIFT_CAMERA_WIDTH_PX}x240 @ {SHIFT_CAMERA_FPS:g} fps",
-                                              "depth_noise": "sgm"},
+    results = RESULTS_DIR / f"finetune_domain_shift_{args.domain}.json"
+    results.parent.mkdir(parents=True, exist_ok=True)
+    results.write_text(json.dumps({"figures": figures, "model": str(model), "finetuned": str(tuned),
+                                   "domain": {"name": args.domain, "what": DOMAINS[args.domain],
+                                              "camera": f"{SHIFT_CAMERA_WIDTH_PX}x240 @ {SHIFT_CAMERA_FPS:g} fps",
+                                              "depth_noise": shifted_config(args.domain).sim.depth_noise},
                                    "table2_before": report.before, "table2_after": report.after,
                                    "held_out_flights": report.held_out_flights, "train_flights": report.train_flights,
                                    "train_runs": train_runs, "parent_runs": parent_runs, "finetuned_runs": tuned_runs,

@@ -320,6 +320,47 @@ def generate_world(seed: int, poisson_radius_m: float | None = None, cfg: WorldC
     return World(cyl, box, ell, cfg.bounds_xy_m, cfg.height_limit_m, start, goal, seed, proto.poisson_radius_m)
 
 
+def enclose_in_hall(world: World, half_width_m: float = 6.0, back_gap_m: float = 2.0, front_gap_m: float = 3.0,
+                    height_m: float = 6.0, thickness_m: float = 0.3, side_walls: bool = True) -> World:
+    """The map's start-to-goal corridor walled in, as an indoor flight arena: the paper's real-world test, whose
+    background stood close behind the obstacles (section V).
+
+    Side walls run parallel to the start-goal line half_width_m either side of it, a back wall stands back_gap_m
+    behind the goal and a front wall front_gap_m behind the start; obstacles whose centre lies outside the hall
+    are dropped (the walls hide them). side_walls=False leaves only the back and front walls (and keeps the
+    obstacles beside the corridor): a background wall behind the goal, the rest of the forest as it was.
+    The walls are boxes, so rendering, clearance and JSON need nothing new.
+    """
+    for name, v in (("half_width_m", half_width_m), ("back_gap_m", back_gap_m), ("front_gap_m", front_gap_m),
+                    ("height_m", height_m), ("thickness_m", thickness_m)):
+        if not (math.isfinite(v) and v > 0.0):
+            raise ValueError(f"enclose_in_hall: {name} = {v!r}; expected a finite number > 0")
+    start_xy, goal_xy = world.start_enu_m[:2], world.goal_enu_m[:2]
+    length_m = float(np.linalg.norm(goal_xy - start_xy))
+    if length_m < 1e-6:
+        raise ValueError("enclose_in_hall: start and goal coincide in x, y; the hall has no direction")
+    along = (goal_xy - start_xy) / length_m
+    across = np.array([-along[1], along[0]])
+    yaw = math.atan2(along[1], along[0])
+    lo, hi = -front_gap_m, length_m + back_gap_m   # hall interior along the line, from the start
+
+    def inside(xy: np.ndarray) -> np.ndarray:
+        rel = xy - start_xy
+        s, c = rel @ along, rel @ across
+        return (s > lo) & (s < hi) & ((np.abs(c) < half_width_m) | (not side_walls))
+
+    t, hz = thickness_m, height_m / 2.0
+    mid = start_xy + along * (lo + hi) / 2.0
+    half_len = (hi - lo) / 2.0 + t
+    walls = [np.r_[mid + across * s * (half_width_m + t / 2.0), hz, half_len, t / 2.0, hz, yaw]
+             for s in ((-1.0, 1.0) if side_walls else ())]
+    walls += [np.r_[start_xy + along * (d + np.sign(d) * t / 2.0), hz, t / 2.0, half_width_m + t, hz, yaw] for d in (lo, hi)]
+    return World(world.cylinders_m[inside(world.cylinders_m[:, :2])],
+                 np.vstack([world.boxes_m[inside(world.boxes_m[:, :2])], np.array(walls)]),
+                 world.ellipsoids_m[inside(world.ellipsoids_m[:, :2])], world.bounds_xy_m, world.height_limit_m,
+                 world.start_enu_m, world.goal_enu_m, world.seed, world.poisson_radius_m)
+
+
 def _draw_clear_point(world: World, rng: np.random.Generator, cfg: WorldConfig, start: np.ndarray | None) -> np.ndarray:
     what = "start" if start is None else "goal"
     for _ in range(cfg.max_tries):
@@ -942,9 +983,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plot", type=Path, default=None, help="write a top-view PNG here")
     p.add_argument("--save", type=Path, default=None, help="write the map as JSON here")
     p.add_argument("--load", type=Path, default=None, help="read a map JSON instead of generating one")
+    p.add_argument("--hall", type=float, default=None, metavar="HALF_WIDTH_M",
+                   help="wall the start-goal corridor in, HALF_WIDTH_M either side, 2 m behind the goal (enclose_in_hall)")
     args = p.parse_args(argv)
     try:
         world = World.load(args.load) if args.load else generate_world(args.seed, args.radius, obstacle_free=args.empty)
+        if args.hall is not None:
+            world = enclose_in_hall(world, half_width_m=args.hall)
     except (WorldFormatError, RuntimeError, ValueError) as exc:
         print(f"sim_bridge.world: {exc}", file=sys.stderr)
         return 1

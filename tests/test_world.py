@@ -13,6 +13,7 @@ from sim_bridge.world import (
     WorldConfig,
     WorldFormatError,
     distance_to_obstacles,
+    enclose_in_hall,
     generate_world,
     main,
     poisson_disc_xy,
@@ -30,6 +31,37 @@ def small_world(cyl=Z4, box=Z7, ell=Z6, bounds=(0.0, 3.0, 0.0, 3.0), height=2.0)
 
 
 # --- maps ----------------------------------------------------------------------------------
+
+
+def test_a_hall_walls_the_start_goal_corridor_in_and_drops_what_lies_outside():
+    world = generate_world(5, poisson_radius_m=4.0)
+    hall = enclose_in_hall(world, half_width_m=5.0, back_gap_m=2.0, front_gap_m=3.0)
+    s, g = world.start_enu_m, world.goal_enu_m
+    along = (g[:2] - s[:2]) / np.linalg.norm(g[:2] - s[:2])
+    across = np.array([-along[1], along[0]])
+    assert len(hall.boxes_m) >= 4 and hall.n_obstacles < world.n_obstacles
+    walls = small_world(box=hall.boxes_m[-4:])
+    # The walls stand where asked: half_width either side, back_gap behind the goal, front_gap behind the start.
+    at = lambda p: float(distance_to_obstacles(walls, np.r_[p, 1.0][None])[0])   # noqa: E731
+    assert at(s[:2]) == pytest.approx(3.0, abs=1e-9)
+    assert at(g[:2]) == pytest.approx(2.0, abs=1e-9)
+    mid = (s[:2] + g[:2]) / 2.0
+    assert at(mid) == pytest.approx(5.0, abs=1e-9)
+    assert at(mid + across * 5.15) < 0.0 and at(mid - across * 5.15) < 0.0      # inside the 0.3 m thick side walls
+    # Nothing kept outside; everything inside kept; the mission itself unchanged.
+    for arr, old in ((hall.cylinders_m, world.cylinders_m), (hall.ellipsoids_m, world.ellipsoids_m)):
+        rel = old[:, :2] - s[:2]
+        inside = (np.abs(rel @ across) < 5.0) & (rel @ along > -3.0) & (rel @ along < np.linalg.norm(g[:2] - s[:2]) + 2.0)
+        assert np.array_equal(arr, old[inside])
+    assert np.array_equal(hall.start_enu_m, s) and np.array_equal(hall.goal_enu_m, g)
+    assert World.from_json(hall.to_json()) == hall
+    with pytest.raises(ValueError, match="half_width_m"):
+        enclose_in_hall(world, half_width_m=0.0)
+    # Without side walls: only the back and front walls, and the obstacles beside the corridor stay.
+    back = enclose_in_hall(world, back_gap_m=2.0, side_walls=False)
+    assert len(back.cylinders_m) > len(hall.cylinders_m)
+    assert float(distance_to_obstacles(small_world(box=back.boxes_m[-2:]), np.r_[g[:2], 1.0][None])[0]) == \
+        pytest.approx(2.0, abs=1e-9)
 
 
 def test_maps_are_reproducible_from_the_seed_and_differ_between_seeds():
@@ -255,3 +287,5 @@ def test_the_command_line_draws_a_map_with_its_trav(tmp_path, capsys):
     assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
     assert World.load(js) == generate_world(3)
     assert main(["--load", str(tmp_path / "nope.json")]) == 1
+    assert main(["--load", str(js), "--hall", "6", "--save", str(js)]) == 0
+    assert World.load(js) == enclose_in_hall(generate_world(3), half_width_m=6.0)
