@@ -180,6 +180,9 @@ def main(argv: list[str] | None = None) -> int:
     results = RESULTS.with_name("dry_run_success_lockstep.json") if args.lockstep else RESULTS
     if cfg.mavlink.setpoint != default_setpoint:
         results = results.with_name(f"{results.stem}_{cfg.mavlink.setpoint}.json")
+    if Path(model_dir).resolve() != (REPO_ROOT / "models" / "default").resolve():
+        # another model (a fine-tuned one, a candidate) never overwrites the shipped model's figures
+        results = results.with_name(f"{results.stem}_{Path(model_dir).parent.name}_{Path(model_dir).name}.json")
     results.write_text(json.dumps({"figures": figures, "model": str(model_dir), "maps": n, "radius_m": [lo, hi],
                                    "mode": "lockstep" if args.lockstep else "two processes, real time",
                                    "setpoint": cfg.mavlink.setpoint,

@@ -132,6 +132,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=3, help="flights in parallel (processes)")
     ap.add_argument("--vae-minutes", type=float, default=None, help="stage 1 budget (default FinetuneConfig's)")
     ap.add_argument("--memory-minutes", type=float, default=None, help="stage 2 budget (default FinetuneConfig's)")
+    ap.add_argument("--vae-batches", type=int, default=None, help="stage 1 batch budget (default FinetuneConfig's)")
+    ap.add_argument("--memory-batches", type=int, default=None, help="stage 2 batch budget (default FinetuneConfig's)")
     args = ap.parse_args(argv)
 
     from mavrl_deploy.learning.finetune import FinetuneConfig, run_finetune
@@ -174,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
               flush=True)
         # 2. fine-tune
         cfg = FinetuneConfig()
-        over = {k: v for k, v in (("vae_max_minutes", args.vae_minutes), ("memory_max_minutes", args.memory_minutes))
+        over = {k: v for k, v in (("vae_max_minutes", args.vae_minutes), ("memory_max_minutes", args.memory_minutes),
+                                  ("vae_max_batches", args.vae_batches), ("memory_max_batches", args.memory_batches))
                 if v is not None}
         cfg = dataclasses.replace(cfg, **over)
         logs = [r["log"] for r in train_runs if r["policy_ticks"] >= cfg.min_steps_per_log]

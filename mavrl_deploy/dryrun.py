@@ -292,11 +292,13 @@ class LockstepFlight:
 
 def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str | Path, *,
                  hooks: tuple[Callable[[FlightLoop, object, float], None], ...] = (), max_sim_s: float = 120.0,
-                 settle_s: float = SETTLE_S, depth_source_factory=None, notifier=None) -> LockstepFlight:
+                 settle_s: float = SETTLE_S, depth_source_factory=None, notifier=None, start_yaw_enu_rad: float = 0.0,
+                 log_kind: str = "lockstep") -> LockstepFlight:
     """Fly one mission in lockstep over real UDP; `hooks(loop, sim, t_s)` run after every sim step.
 
     After the loop ends, the sim keeps running `settle_s` more (nobody commanding), so the caller sees
     where the vehicle settles (hovering in the autopilot's failsafe mode, or landed). The sim is closed.
+    start_yaw_enu_rad: the sim drone boots with this heading (0 = facing east); log_kind: the log's metadata kind.
     """
     from mavrl_deploy.flightlog import FlightLogWriter
     from mavrl_deploy.mavlink_link import MavlinkLink
@@ -304,18 +306,19 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
     from sim_bridge.lockstep import LockstepSim
 
     port = free_udp_port()
-    sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=("127.0.0.1", port))
+    sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=("127.0.0.1", port), start_yaw_enu_rad=start_yaw_enu_rad)
     try:
         clock = LockstepClock(sim)
         link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{port}"), clock)
         depth = LockstepDepthSource(sim) if depth_source_factory is None else depth_source_factory(sim)
-        writer = FlightLogWriter(log_path, clock, cfg.logging, metadata={"kind": "lockstep", "config": cfg.name})
+        writer = FlightLogWriter(log_path, clock, cfg.logging, metadata={"kind": log_kind, "config": cfg.name})
         loop = FlightLoop(cfg, link, depth, policy, mpc, writer, clock, goal_enu_m, notifier=notifier)
         for hook in hooks:
             clock.hooks.append(lambda t, h=hook: h(loop, sim, t))
         result = loop.run(max_duration_s=max_sim_s)
         clock.hooks.clear()
-        sim.step(settle_s)
+        if settle_s > 0.0:
+            sim.step(settle_s)
         return LockstepFlight(result, sim, loop, Path(log_path))
     finally:
         sim.close()

@@ -243,9 +243,11 @@ def test_cli_finetunes_and_exports_with_parent_logs_and_errors(parent_model, log
 
     out, run = tmp_path / "models" / "tuned", tmp_path / "run"
     rc = main(["finetune", "--logs", *map(str, logs), "--model", str(parent_model), "--out", str(out), "--run-dir", str(run),
-               "--preset", "tiny", "--no-progress", "--fused", "never"])
+               "--preset", "tiny", "--no-progress", "--fused", "never", "--vae-batches", "3", "--memory-batches", "3"])
     printed = capsys.readouterr().out
     assert rc == 0, printed
+    # the batch budgets reach both stages (the tiny preset's own is 4)
+    assert [json.loads((run / d / "DONE").read_text())["batches"] for d in ("stage1_vae", "stage2_memory")] == [3, 3]
     lines = dict(line.split("=", 1) for line in printed.splitlines() if "=" in line and " " not in line)
     for key in ("finetune_current_err_before", "finetune_current_err_after", "finetune_current_err_drop_pct",
                 "finetune_past_err_before", "finetune_past_err_after", "finetune_minutes"):

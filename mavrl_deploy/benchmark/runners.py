@@ -247,27 +247,13 @@ def _full_stack(stack, cfg) -> tuple[Any, Any]:
 
 def fly_lockstep_from(cfg, world, goal_enu_m, policy, mpc, log_path: Path, start_yaw_enu_rad: float, hook,
                       max_sim_s: float):  # -> FlightResult
-    """`dryrun.fly_lockstep` with the sim drone booted at a given yaw (fly_lockstep boots it facing east): the same
-    parts (LockstepSim over real UDP, LockstepClock, MavlinkLink, LockstepDepthSource, FlightLogWriter, FlightLoop);
+    """`dryrun.fly_lockstep` (LockstepSim over real UDP, LockstepClock, MavlinkLink, LockstepDepthSource,
+    FlightLogWriter, FlightLoop) with the sim drone booted at a given yaw and no settling after the loop;
     `hook(loop, sim, t_s)` runs after every sim step."""
-    from mavrl_deploy.dryrun import LockstepClock, free_udp_port
-    from mavrl_deploy.flight import FlightLoop
-    from mavrl_deploy.flightlog import FlightLogWriter
-    from mavrl_deploy.mavlink_link import MavlinkLink
-    from mavrl_deploy.sensors.sim import LockstepDepthSource
-    from sim_bridge.lockstep import LockstepSim
+    from mavrl_deploy.dryrun import fly_lockstep
 
-    port = free_udp_port()
-    sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=("127.0.0.1", port), start_yaw_enu_rad=start_yaw_enu_rad)
-    try:
-        clock = LockstepClock(sim)
-        link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{port}"), clock)
-        writer = FlightLogWriter(log_path, clock, cfg.logging, metadata={"kind": "bench", "config": cfg.name})
-        loop = FlightLoop(cfg, link, LockstepDepthSource(sim), policy, mpc, writer, clock, goal_enu_m)
-        clock.hooks.append(lambda t: hook(loop, sim, t))
-        return loop.run(max_duration_s=max_sim_s)
-    finally:
-        sim.close()
+    return fly_lockstep(cfg, world, goal_enu_m, policy, mpc, log_path, hooks=(hook,), max_sim_s=max_sim_s, settle_s=0.0,
+                        start_yaw_enu_rad=start_yaw_enu_rad, log_kind="bench").result
 
 
 def run_trial_full(spec: TrialSpec, keep_trajectory: bool = True) -> TrialResult:

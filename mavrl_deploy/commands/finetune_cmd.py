@@ -33,6 +33,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", choices=("default", "tiny"), default="default", help="budgets (tiny: smoke tests)")
     p.add_argument("--vae-minutes", type=float, default=None, help="stage 1 wall-clock budget")
     p.add_argument("--memory-minutes", type=float, default=None, help="stage 2 wall-clock budget")
+    p.add_argument("--vae-batches", type=int, default=None,
+                   help="stage 1 batch budget (default 1200; whichever of batches and minutes ends first stops it: "
+                        "give batches and generous minutes for a result that does not depend on the machine's load)")
+    p.add_argument("--memory-batches", type=int, default=None, help="stage 2 batch budget (default 600)")
     p.add_argument("--held-out-fraction", type=float, default=None, help="share of the flights held out (default 0.2)")
     p.add_argument("--seed", type=int, default=None, help="seed of batch sampling")
     p.add_argument("--fused", choices=("auto", "always", "never"), default="auto",
@@ -47,6 +51,7 @@ def _run(args: argparse.Namespace) -> int:
 
     cfg = TINY_CONFIG if args.preset == "tiny" else FinetuneConfig()
     overrides = {k: v for k, v in (("vae_max_minutes", args.vae_minutes), ("memory_max_minutes", args.memory_minutes),
+                                   ("vae_max_batches", args.vae_batches), ("memory_max_batches", args.memory_batches),
                                    ("held_out_fraction", args.held_out_fraction), ("seed", args.seed)) if v is not None}
     expected_camera = align_camera = None
     try:
