@@ -45,8 +45,6 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
 RESULTS = REPO_ROOT / "bench" / "results" / "dry_run_success.json"
-# --lockstep: the largest MPC solve deadline the config allows (MpcConfig.solve_deadline_ms's range).
-LOCKSTEP_MPC_DEADLINE_MS = 50.0
 
 
 def avoid_tick_ms(log_path: Path, field: str = "tick_ms") -> list[float]:
@@ -67,16 +65,10 @@ def avoid_tick_ms(log_path: Path, field: str = "tick_ms") -> list[float]:
 
 def fly_lockstep_map(cfg, world, out: Path, policy, mpc):
     """One map in lockstep: (DryRunSummary, log path)."""
-    from mavrl_deploy.dryrun import fly_lockstep, plot_trajectory, summarize
+    from mavrl_deploy.dryrun import dry_run_lockstep
 
-    out.mkdir(parents=True, exist_ok=True)
-    f = fly_lockstep(cfg, world, world.goal_enu_m, policy, mpc, out / "flight.mcap",
-                     max_sim_s=cfg.flight.mission_timeout_s + 60.0)
-    s = summarize(f.result, world, world.goal_enu_m, cfg.airframe.radius_m, crashed=f.sim.crash is not None)
-    plot_trajectory(world, f.result, world.goal_enu_m, out / "trajectory.png",
-                    title=f"lockstep, world seed {world.seed} (Poisson r = {world.poisson_radius_m:.1f} m): {s.outcome}")
-    (out / "summary.json").write_text(json.dumps({**s.as_dict(), "stats": f.result.stats}, indent=2, default=str))
-    return s, f.log_path
+    res = dry_run_lockstep(cfg, world, out, policy=policy, mpc=mpc, print_fn=lambda line: None, title="lockstep")
+    return res.summary, res.log_path
 
 
 def kinematic_success(checkpoint: Path, worlds: list, episodes: int) -> float:
@@ -116,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     from mavrl_deploy.config import load_sim_config
-    from mavrl_deploy.dryrun import DryRunError, dry_run, load_policy_and_mpc, resolve_model
+    from mavrl_deploy.dryrun import DryRunError, dry_run, load_policy_and_mpc, lockstep_config, resolve_model
     from sim_bridge.world import generate_world
 
     try:
@@ -127,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = Path(args.checkpoint) if args.checkpoint else model_dir / "torch"
     cfg = load_sim_config()
     if args.lockstep:
-        cfg = dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_deadline_ms=LOCKSTEP_MPC_DEADLINE_MS))
+        cfg = lockstep_config(cfg)
     default_setpoint = cfg.mavlink.setpoint
     if args.setpoint is not None:
         cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, setpoint=args.setpoint))

@@ -26,6 +26,7 @@ A hall flight takes ~20-80 s of wall time here, an SGM one ~1-10 min; the hall r
 (7 + 2 x 10 flights, 2 workers) ~35 minutes.
 
     python bench/finetune_domain_shift.py [--domain hall|sgm] [--out runs/finetune_shift] [--eval-maps 5] [--workers 2]
+The run of record: `--out runs/finetune_hall3 --eval-maps 10 --workers 2` (its budgets are the defaults).
 """
 
 from __future__ import annotations
@@ -130,10 +131,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--domain", choices=sorted(DOMAINS), default="hall",
                     help="the shift: " + "; ".join(f"{k}: {v}" for k, v in DOMAINS.items()) + " (default hall)")
     ap.add_argument("--workers", type=int, default=3, help="flights in parallel (processes)")
-    ap.add_argument("--vae-minutes", type=float, default=None, help="stage 1 budget (default FinetuneConfig's)")
-    ap.add_argument("--memory-minutes", type=float, default=None, help="stage 2 budget (default FinetuneConfig's)")
-    ap.add_argument("--vae-batches", type=int, default=None, help="stage 1 batch budget (default FinetuneConfig's)")
-    ap.add_argument("--memory-batches", type=int, default=None, help="stage 2 batch budget (default FinetuneConfig's)")
+    # Batch budgets with generous minute caps: the figures then do not depend on how loaded the machine is (with
+    # FinetuneConfig's minute budgets a loaded run got 386 VAE batches instead of 693 and a 16.8% drop, not 20.2%).
+    ap.add_argument("--vae-minutes", type=float, default=20.0, help="stage 1 wall-clock cap (default 20)")
+    ap.add_argument("--memory-minutes", type=float, default=20.0, help="stage 2 wall-clock cap (default 20)")
+    ap.add_argument("--vae-batches", type=int, default=700, help="stage 1 batch budget (default 700)")
+    ap.add_argument("--memory-batches", type=int, default=150, help="stage 2 batch budget (default 150)")
     args = ap.parse_args(argv)
 
     from mavrl_deploy.learning.finetune import FinetuneConfig, run_finetune

@@ -40,6 +40,8 @@ SIM_START_TIMEOUT_S = 90.0
 SIM_NICE = 5
 # Sim time past the end of the flight that fly_lockstep keeps stepping (so tests see where it settles).
 SETTLE_S = 3.0
+# Lockstep: the largest MPC solve deadline the config allows (MpcConfig.solve_deadline_ms's range).
+LOCKSTEP_MPC_DEADLINE_MS = 50.0
 MODEL_MISSING_HELP = ("the model folder {path} does not exist (no manifest.json). Train and export one:\n"
                       "  mavrl train all --run-dir runs/main && mavrl train publish --run-dir runs/main\n"
                       "  mavrl export --checkpoint models/default/torch --out models/default\n"
@@ -334,7 +336,7 @@ class DryRunOutput:
     log_path: Path
     plot_path: Path
     summary_path: Path
-    sim_log_path: Path
+    sim_log_path: Path | None        # None in lockstep (the sim runs in this process)
 
 
 def _sim_command(config_path: Path, world_path: Path, listen_port: int, send_port: int, camera: str) -> list[str]:
@@ -409,7 +411,43 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
     for line in summary.lines():
         print_fn(line)
     print_fn(f"log {log_path}, plot {plot_path}, summary {summary_path}")
+    if "loop_starved" in result.event_codes():
+        print_fn("this machine could not run the loop in real time beside the sim (loop_starved above): "
+                 "`mavrl dry-run --lockstep` flies the same loop with the sim stepping while the loop waits")
     return DryRunOutput(summary, result, log_path, plot_path, summary_path, sim_log)
+
+
+def lockstep_config(cfg: DroneConfig) -> DroneConfig:
+    """cfg for a lockstep flight: time is virtual there, so the MPC's wall-clock solve deadline (whose misses on a
+    loaded machine swap in the geometric fallback) is lifted to the largest the config allows."""
+    return dataclasses.replace(cfg, mpc=dataclasses.replace(cfg.mpc, solve_deadline_ms=LOCKSTEP_MPC_DEADLINE_MS))
+
+
+def dry_run_lockstep(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, model_dir: str | Path | None = None,
+                     max_flight_s: float | None = None, print_fn=print, policy=None, mpc=None,
+                     title: str = "lockstep dry run") -> DryRunOutput:
+    """`dry_run` against the in-process lockstep sim (`fly_lockstep`: the same loop, MAVLink over UDP, camera,
+    MPC and supervisor, the sim stepping while the loop sleeps): deterministic, and it flies on a machine too
+    busy for real time. Writes flight.mcap, summary.json, trajectory.png and world.json to out_dir.
+    `policy`/`mpc` passed in must come from lockstep_config(cfg)."""
+    goal = np.asarray(world.goal_enu_m if goal_enu_m is None else goal_enu_m, dtype=float)
+    cfg = lockstep_config(cfg)
+    if policy is None or mpc is None:
+        policy, mpc = load_policy_and_mpc(cfg, model_dir if model_dir is not None else cfg.policy.model_dir)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    world.save(out / "world.json")
+    f = fly_lockstep(cfg, world, goal, policy, mpc, out / "flight.mcap",
+                     max_sim_s=max_flight_s or cfg.flight.mission_timeout_s + 60.0, log_kind="dry-run-lockstep")
+    summary = summarize(f.result, world, goal, cfg.airframe.radius_m, crashed=f.sim.crash is not None)
+    plot_path, summary_path = out / "trajectory.png", out / "summary.json"
+    plot_trajectory(world, f.result, goal, plot_path,
+                    title=f"{title}, world seed {world.seed} (Poisson r = {world.poisson_radius_m:.1f} m): {summary.outcome}")
+    summary_path.write_text(json.dumps({**summary.as_dict(), "stats": f.result.stats}, indent=2, default=str))
+    for line in summary.lines():
+        print_fn(line)
+    print_fn(f"log {f.log_path}, plot {plot_path}, summary {summary_path}")
+    return DryRunOutput(summary, f.result, f.log_path, plot_path, summary_path, None)
 
 
 def _lower_priority() -> None:

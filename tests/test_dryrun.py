@@ -119,6 +119,26 @@ def test_two_process_mission_takeoff_goal_landing(flight_models, mission, tmp_pa
 
 
 @pytest.mark.integration
+def test_lockstep_dry_run_flies_the_same_mission_in_one_process(flight_models, mission, tmp_path):
+    """`mavrl dry-run --lockstep`: the sim in the daemon's process, stepped while the loop waits; the same outputs
+    (summary, plot, a complete log with every topic) and no sim process."""
+    out = tmp_path / "lockstep"
+    r = subprocess.run(dry_run_cmd(mission, flight_models["goal"], out, 3.0) + ["--lockstep"], capture_output=True,
+                       text=True, env=env(), timeout=240)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "outcome: arrived" in r.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outcome"] == "arrived" and summary["final_phase"] == "done"
+    assert (out / "trajectory.png").stat().st_size > 10_000
+    assert not (out / "sim.log").exists() and not (out / "sim.pid").exists()
+    with FlightLogReader(out / "flight.mcap") as reader:
+        s = reader.summary()
+        codes = [e["code"] for e in reader.events()]
+    assert s.complete and set(TOPICS) <= set(s.topics), set(TOPICS) - set(s.topics)
+    assert codes.index("takeoff_done") < codes.index("goal_reached") < codes.index("landed")
+
+
+@pytest.mark.integration
 def test_sigkill_log_reads_to_last_flushed_second(flight_models, mission, tmp_path):
     out = tmp_path / "kill"
     proc = subprocess.Popen(dry_run_cmd(mission, flight_models["goal"], out, 20.0), stdout=subprocess.PIPE,

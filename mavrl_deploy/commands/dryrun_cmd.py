@@ -11,7 +11,8 @@ MAVLink/UDP and the camera socket (exactly as `mavrl fly` flies hardware), from 
 landing. Prints the outcome, mission time, path length, mean and max speed, loop timing p50/p99 and MPC
 fallbacks, and writes OUT/flight.mcap (open it in Foxglove or with `mavrl log info`), OUT/trajectory.png
 (the path over the obstacle map coloured by speed, as the paper's Fig. 4b), OUT/summary.json, OUT/sim.log.
-Exit status 0 = arrived and landed, 1 = anything else.
+--lockstep runs the sim in this process instead, stepped while the loop waits: for machines too busy to keep
+real time (the starvation failsafe lands a real-time dry run there). Exit status 0 = arrived and landed, 1 = anything else.
 """
 
 
@@ -28,6 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="calibration file of the simulated drone (default calibration/sim.toml)")
     p.add_argument("--max-flight-s", type=float, default=None, metavar="S",
                    help="land after S seconds whatever happens (default mission_timeout_s + 60)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="fly against the sim in this process, stepped while the loop waits (same loop, MAVLink over "
+                        "UDP, camera, MPC): deterministic, and it flies on a machine too busy for real time")
     p.set_defaults(func=_run)
 
 
@@ -37,7 +41,7 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from mavrl_deploy.config import load_config, load_sim_config
-    from mavrl_deploy.dryrun import DryRunError, dry_run
+    from mavrl_deploy.dryrun import DryRunError, dry_run, dry_run_lockstep
     from mavrl_deploy.manifest import ManifestError
     from sim_bridge.server import load_world_arg
 
@@ -53,8 +57,9 @@ def _run(args: argparse.Namespace) -> int:
     print(f"mavrl dry-run: world {args.world} ({world.n_obstacles} obstacles), model {args.model}, output {out}",
           flush=True)
     try:
-        res = dry_run(cfg, world, out, goal_enu_m=args.goal, model_dir=args.model, max_flight_s=args.max_flight_s,
-                      print_fn=lambda line: print(line, flush=True))
+        fly = dry_run_lockstep if args.lockstep else dry_run
+        res = fly(cfg, world, out, goal_enu_m=args.goal, model_dir=args.model, max_flight_s=args.max_flight_s,
+                  print_fn=lambda line: print(line, flush=True))
     except (DryRunError, ManifestError) as exc:
         print(f"mavrl dry-run: {exc}", file=sys.stderr)
         return 1
