@@ -179,20 +179,6 @@ def summarize(result: FlightResult, world, goal_enu_m, radius_m: float, crashed:
         policy_failures=st["policy_failures"], events=tuple(str(e) for e in result.events))
 
 
-def draw_world(ax, world) -> None:
-    """The obstacle map from above on a matplotlib axis: trees brown, bushes green, blocks grey."""
-    from matplotlib.patches import Circle, Ellipse, Polygon
-
-    for x, y, r, _h in world.cylinders_m:
-        ax.add_patch(Circle((x, y), r, color="saddlebrown"))
-    for cx, cy, _cz, rx, ry, _rz in world.ellipsoids_m:
-        ax.add_patch(Ellipse((cx, cy), 2 * rx, 2 * ry, color="forestgreen", alpha=0.8))
-    for cx, cy, _cz, hx, hy, _hz, yaw in world.boxes_m:
-        c, s = math.cos(yaw), math.sin(yaw)
-        ax.add_patch(Polygon([(cx + c * sx * hx - s * sy * hy, cy + s * sx * hx + c * sy * hy)
-                              for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))], color="slategray"))
-
-
 def plot_trajectory(world, result: FlightResult, goal_enu_m, path: str | Path, title: str = "") -> None:
     """Top view: obstacles, start, goal and the flown path coloured by horizontal speed (paper Fig. 4b)."""
     import matplotlib
@@ -200,6 +186,8 @@ def plot_trajectory(world, result: FlightResult, goal_enu_m, path: str | Path, t
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
+
+    from sim_bridge.world import draw_world
 
     p, v = result.trajectory_pos_enu_m, result.trajectory_vel_enu_m_s
     fig, ax = plt.subplots(figsize=(7, 7.5))

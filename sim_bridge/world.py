@@ -937,26 +937,32 @@ def traversability(world: World, res_m: float = 0.15, d_drone_m: float = 0.707, 
 # --- plotting and the command line -----------------------------------------------------------
 
 
-def plot_world(world: World, path: str | Path, trav: TravResult | None = None) -> None:
-    """Top view of the map: obstacles, bounds, start and goal; TRAV in the title."""
-    import matplotlib
+def draw_world(ax, world: World) -> None:
+    """The obstacle map from above on a matplotlib axis: trees brown, bushes green, blocks grey."""
+    from matplotlib.patches import Circle, Ellipse, Polygon
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle, Ellipse, Polygon, Rectangle
-
-    trav = trav if trav is not None else traversability(world)
-    fig, ax = plt.subplots(figsize=(7, 7.5))
-    x0, x1, y0, y1 = world.bounds_xy_m
     for x, y, r, _h in world.cylinders_m:
         ax.add_patch(Circle((x, y), r, color="saddlebrown"))
     for cx, cy, _cz, rx, ry, _rz in world.ellipsoids_m:
         ax.add_patch(Ellipse((cx, cy), 2 * rx, 2 * ry, color="forestgreen", alpha=0.8))
     for cx, cy, _cz, hx, hy, _hz, yaw in world.boxes_m:
         c, s = math.cos(yaw), math.sin(yaw)
-        corners = [(cx + c * sx * hx - s * sy * hy, cy + s * sx * hx + c * sy * hy)
-                   for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
-        ax.add_patch(Polygon(corners, color="slategray"))
+        ax.add_patch(Polygon([(cx + c * sx * hx - s * sy * hy, cy + s * sx * hx + c * sy * hy)
+                              for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))], color="slategray"))
+
+
+def plot_world(world: World, path: str | Path, trav: TravResult | None = None) -> None:
+    """Top view of the map: obstacles, bounds, start and goal; TRAV in the title."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    trav = trav if trav is not None else traversability(world)
+    fig, ax = plt.subplots(figsize=(7, 7.5))
+    x0, x1, y0, y1 = world.bounds_xy_m
+    draw_world(ax, world)
     ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ls="--", color="k"))
     ax.plot(*world.start_enu_m[:2], "b^", ms=10, label=f"start z={world.start_enu_m[2]:.1f} m")
     ax.plot(*world.goal_enu_m[:2], "r*", ms=14, label=f"goal z={world.goal_enu_m[2]:.1f} m")
