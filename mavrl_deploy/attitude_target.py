@@ -28,16 +28,19 @@ def clamp_tilt_enu_flu(q_enu_flu: np.ndarray, max_tilt_rad: float) -> np.ndarray
     """The attitude tilted no further than max_tilt_rad from level, the heading kept: a too-steep target is
     rotated back about the horizontal axis perpendicular to its tilt."""
     q = frames.quat_normalize(np.asarray(q_enu_flu, dtype=float))
-    z_body_enu = frames.quat_rotate(q, np.array([0.0, 0.0, 1.0]))
-    tilt = math.acos(min(max(float(z_body_enu[2]), -1.0), 1.0))
+    w, x, y, z = q.tolist()
+    # the body z axis in ENU: the third column of the rotation matrix
+    zx, zy, zz = 2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)
+    tilt = math.acos(min(max(zz, -1.0), 1.0))
     if tilt <= max_tilt_rad:
         return q
-    axis_enu = np.cross(z_body_enu, np.array([0.0, 0.0, 1.0]))
-    norm = float(np.linalg.norm(axis_enu))
+    ax, ay = zy, -zx             # z_body x up: horizontal, perpendicular to the tilt
+    norm = math.hypot(ax, ay)
     if norm < 1e-9:  # upside down exactly: any horizontal axis brings it back
-        axis_enu, norm = np.array([1.0, 0.0, 0.0]), 1.0
+        ax, ay, norm = 1.0, 0.0, 1.0
     half = 0.5 * (tilt - max_tilt_rad)
-    q_back_enu = np.concatenate([[math.cos(half)], math.sin(half) * axis_enu / norm])
+    s = math.sin(half) / norm
+    q_back_enu = np.array([math.cos(half), s * ax, s * ay, 0.0])
     return frames.quat_normalize(frames.quat_multiply(q_back_enu, q))
 
 
@@ -45,10 +48,10 @@ def attitude_target_enu_flu(q_enu_flu: np.ndarray, rates_flu_rad_s: np.ndarray, 
                             max_tilt_rad: float) -> np.ndarray:
     """The attitude target (body FLU -> world ENU, w x y z) that makes a proportional attitude loop fly
     `rates_flu_rad_s` from attitude `q_enu_flu`, with its tilt clamped to max_tilt_rad."""
-    rot_flu = np.asarray(rates_flu_rad_s, dtype=float) * np.asarray(lead_s, dtype=float)   # rotation vector, body
-    angle = float(np.linalg.norm(rot_flu))
+    rx, ry, rz = (np.asarray(rates_flu_rad_s, dtype=float) * np.asarray(lead_s, dtype=float)).tolist()  # rotation vector
+    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
     q = np.asarray(q_enu_flu, dtype=float)
     if angle > 1e-12:
-        dq = np.concatenate([[math.cos(0.5 * angle)], math.sin(0.5 * angle) * rot_flu / angle])
-        q = frames.quat_multiply(q, dq)
+        s = math.sin(0.5 * angle) / angle
+        q = frames.quat_multiply(q, np.array([math.cos(0.5 * angle), s * rx, s * ry, s * rz]))
     return clamp_tilt_enu_flu(q, max_tilt_rad)

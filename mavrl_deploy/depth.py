@@ -35,7 +35,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from mavrl_deploy.frames import matrix_to_quat, quat_from_euler_zyx, quat_to_matrix
+from mavrl_deploy.frames import matrix_to_quat, quat_from_euler_zyx, quat_normalize, quat_to_matrix
 from mavrl_deploy.records import CameraIntrinsics
 
 NET_SIZE_PX = 256
@@ -323,19 +323,33 @@ def ground_in_range(pos_enu_m, q_enu_flu, cam) -> bool:
     A working depth camera always returns some in-range pixels when this holds; when it does not (nose up in
     open space, the ground beyond the range) an image with no data is a true picture of open space, not a
     fault (safety.depth_frame_problem's content check). Samples a 9 x 9 grid of pixels, depth along the axis.
+    Only the world z row of the camera's rotation matters, so the mount's part is cached (a per-frame check).
     """
-    cam_pos, q_enu_cam = camera_pose(pos_enu_m, q_enu_flu, cam.position_body_m, cam.rpy_body_deg)
-    u = (np.linspace(0.0, cam.width_px - 1.0, 9) - cam.cx_px) / cam.fx_px
-    v = (np.linspace(0.0, cam.height_px - 1.0, 9) - cam.cy_px) / cam.fy_px
-    uu, vv = np.meshgrid(u, v)
-    rays_cam = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])      # optical frame, unit depth
-    down_enu = (quat_to_matrix(q_enu_cam) @ rays_cam)[2]                 # world z change per metre of depth
-    height_m = float(cam_pos[2])
+    rays_flu = _ground_rays_flu(cam.width_px, cam.height_px, cam.cx_px, cam.cy_px, cam.fx_px, cam.fy_px,
+                                tuple(cam.rpy_body_deg))
+    w, x, y, z = quat_normalize(np.asarray(q_enu_flu, dtype=float)).tolist()
+    z_row_enu_flu = np.array([2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)])
+    height_m = float(np.asarray(pos_enu_m, dtype=float)[2] + z_row_enu_flu @ np.asarray(cam.position_body_m, dtype=float))
     if height_m <= 0.0:
         return True
+    down_enu = z_row_enu_flu @ rays_flu                  # world z change per metre of depth, per ray
     with np.errstate(divide="ignore"):
         depth_m = np.where(down_enu < 0.0, height_m / -down_enu, np.inf)
     return bool(np.any((depth_m >= cam.depth_min_m) & (depth_m <= cam.depth_max_m)))
+
+
+@lru_cache(maxsize=8)
+def _ground_rays_flu(width_px: int, height_px: int, cx_px: float, cy_px: float, fx_px: float, fy_px: float,
+                     rpy_body_deg: tuple[float, float, float]) -> np.ndarray:
+    """(3, 81) the 9 x 9 grid's rays (unit depth along the optical axis) in body FLU, for ground_in_range."""
+    u = (np.linspace(0.0, width_px - 1.0, 9) - cx_px) / fx_px
+    v = (np.linspace(0.0, height_px - 1.0, 9) - cy_px) / fy_px
+    uu, vv = np.meshgrid(u, v)
+    rays_cam = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])      # optical frame, unit depth
+    roll, pitch, yaw = (math.radians(a) for a in rpy_body_deg)
+    rays = quat_to_matrix(quat_from_euler_zyx(roll, pitch, yaw)) @ _R_LINK_OPTICAL @ rays_cam
+    rays.setflags(write=False)
+    return rays
 
 
 def level_rotation(q_enu_cam: np.ndarray) -> np.ndarray:

@@ -35,12 +35,17 @@ MPC + send, the whole tick) is measured with perf_counter and logged on /loop_ti
 
 What is not control stays out of the tick (issue 8: tick p99 <= 5 ms): depth frames are preprocessed by a
 `sensors.worker.DepthWorker` thread as they arrive, re-levelled first when policy.gravity_align (with the
-telemetry attitude at exposure, `AttitudeHistory`); the policy step takes the newest prepared frame with its
-own exposure stamp, and the supervisor's depth age is that frame's (a worker that falls behind is stale
-depth, like a camera that stops), log records are encoded and written by the flight log's writer thread, the decoder's
-reconstructions run on that thread too, and `run()` shortens the interpreter's GIL switch interval
-(GIL_SWITCH_S) so those threads hand the GIL back within a fraction of a millisecond, freezes what start-up
-built out of the garbage collector's reach and runs the collector between ticks instead of inside them.
+telemetry attitude at exposure, `AttitudeHistory`), and encoded there too (`OnnxPolicy.encode`, the VAE: 30
+frames a second, ~1-1.5 ms each, ONNX Runtime releasing the GIL); the policy step takes the newest prepared
+frame with its own exposure stamp and code and runs the LSTM and the actor on it (`step_encoded`; the same
+graphs, so the same numbers as `step`), and the supervisor's depth age is that frame's (a worker that falls
+behind is stale depth, like a camera that stops). Log records are encoded and written by the flight log's
+writer thread, the decoder's reconstructions run on that thread too. Those threads wait on the loop's
+`tick_gate.TickGate`, closed while a tick runs, so their Python does not take the GIL from a tick (the depth
+worker also waits for enough slack before the next tick); `run()` shortens the interpreter's GIL switch
+interval (GIL_SWITCH_S) so that a thread caught mid-record hands it back within a fraction of a millisecond,
+freezes what start-up built out of the garbage collector's reach and runs the collector between ticks
+instead of inside them.
 
 Starvation (issue 12): MPC setpoints are only safe from a live loop (PX4 keeps flying the last one until
 COM_OF_LOSS_T, and it was computed for one period), so `StarvationMonitor` watches the deadline misses
@@ -85,6 +90,7 @@ from mavrl_deploy.safety import (
     depth_frame_problem,
 )
 from mavrl_deploy.sensors.worker import AttitudeHistory, DepthWorker
+from mavrl_deploy.tick_gate import TickGate
 
 log = logging.getLogger(__name__)
 
@@ -280,8 +286,15 @@ class FlightLoop:
         threaded = isinstance(clock, MonotonicClock) if depth_thread is None else bool(depth_thread)
         # gravity_align: the worker re-levels each frame with the attitude at its exposure, from the telemetry
         self._attitudes = AttitudeHistory() if cfg.policy.gravity_align else None
-        self._depth = DepthWorker(depth_source, self._depth_spec, threaded=threaded,
-                                  camera_rotation=self._camera_rotation if cfg.policy.gravity_align else None)
+        # the log writer and the depth worker do their work between ticks (tick_gate.py)
+        self.gate = TickGate()
+        self._next_tick_s = math.inf        # when run() starts the next tick (monotonic s; inf: unknown)
+        self._real_time = isinstance(clock, MonotonicClock)
+        if hasattr(log_writer, "yield_to"):
+            log_writer.yield_to(self.gate)
+        self._depth = DepthWorker(depth_source, self._depth_spec, threaded=threaded, gate=self.gate,
+                                  camera_rotation=self._camera_rotation if cfg.policy.gravity_align else None,
+                                  encode=getattr(policy, "encode", None) if hasattr(policy, "step_encoded") else None)
         self._frame = None
         self._policy_ok = True
         self._mpc_ok = True
@@ -355,6 +368,13 @@ class FlightLoop:
             self._depth.start()
         else:
             self._depth.sync()
+        self.gate.close()
+        try:
+            return self._timed_tick()
+        finally:
+            self.gate.open(self._next_tick_s)
+
+    def _timed_tick(self) -> SupervisorOutput:
         t0 = time.perf_counter()
         c0 = time.thread_time()
         now = self.clock.now()
@@ -654,7 +674,12 @@ class FlightLoop:
             return
         x_t = compute_x_t_from_world_velocity(est.pos_enu_m, est.vel_enu_m_s, est.yaw_enu_rad, self.goal_enu_m)
         try:
-            step = self.policy.step(image, x_t)
+            if prepared.encode_error is not None:
+                raise prepared.encode_error
+            if prepared.z_vae is not None:      # encoded by the depth worker as the frame arrived
+                step = self.policy.step_encoded(prepared.z_vae, x_t)
+            else:
+                step = self.policy.step(image, x_t)
         except (NonFiniteOutputError, PolicyInputError) as exc:
             self.stats.policy_failures += 1
             if self._policy_ok:
@@ -780,6 +805,8 @@ class FlightLoop:
         gc.disable()         # and collect in the slack between ticks instead of inside one (_collect_garbage)
         try:
             while True:
+                if self._real_time:     # the gate tells the threads waiting on it how much slack is left
+                    self._next_tick_s = deadline + self.period_s
                 try:
                     out = self.tick()
                     self._consecutive_errors = 0

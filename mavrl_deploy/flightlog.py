@@ -72,6 +72,8 @@ MAX_CHUNK_BYTES = 1 << 30
 CLOSE_TIMEOUT_S = 10.0
 # Queue budget of a deferred reconstruction (three 256x256 mono8 images, base64).
 RECON_QUEUE_BYTES = 3 * 256 * 256 * 2
+# Slack a chunk flush (zstd of up to chunk_size_kb, a file write) waits for before the loop's next tick.
+FLUSH_SLACK_S = 0.004
 # Image bytes base64-encoded per call on the writer thread (a multiple of 3, so the slices concatenate).
 B64_SLICE_BYTES = 3 * 16384
 
@@ -337,10 +339,15 @@ class FlightLogWriter:
         except OSError as exc:      # the header is buffered; a full disk shows at the first flush instead
             self._fail(f"{self.path}: {exc.strerror or exc}; logging stopped")
         self._next_flush = time.monotonic() + self.cfg.flush_period_s
+        self._gate = None
         self._thread: threading.Thread | None = None
         if threaded:
             self._thread = threading.Thread(target=self._run, name="flightlog", daemon=True)
             self._thread.start()
+
+    def yield_to(self, gate) -> None:
+        """Write only while `gate` (a tick_gate.TickGate: the flight loop's) is open, i.e. between ticks."""
+        self._gate = gate
 
     # -- public: state -----------------------------------------------------------------------------
 
@@ -556,8 +563,13 @@ class FlightLogWriter:
             if item is _STOP:
                 self._drain_then_finish()
                 return
+            gate = self._gate
             if item is not None:
+                if gate is not None:
+                    gate.wait()
                 self._handle(item)
+            if gate is not None and time.monotonic() >= self._next_flush:
+                gate.wait(FLUSH_SLACK_S)
             self._maybe_flush()
 
     def _drain_then_finish(self) -> None:

@@ -10,10 +10,14 @@ Conventions (REP-103 for ours, MAVLink for theirs):
 - The heading frame is the yaw-only body frame the policy uses (paper Eq. 3): x along the
   heading, z up, no roll or pitch.
 
-All functions are pure and accept arrays of shape (..., 3) or (..., 4).
+All functions are pure and accept arrays of shape (..., 3) or (..., 4). A single vector or quaternion (the
+flight loop's case, several hundred calls a second) takes a scalar path: numpy's per-call overhead on a
+4-element array is ~10x the arithmetic (session 5: quaternion helpers were 0.4 ms of a 3.4 ms tick).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -29,6 +33,9 @@ _Q_FLU_TO_FRD = np.array([0.0, 1.0, 0.0, 0.0])
 def enu_to_ned(vec_enu: np.ndarray) -> np.ndarray:
     """World vector ENU -> NED (positions, velocities, accelerations)."""
     v = np.asarray(vec_enu, dtype=float)
+    if v.shape == (3,):
+        x, y, z = v.tolist()
+        return np.array([y, x, -z])
     return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
 
 
@@ -40,6 +47,9 @@ def ned_to_enu(vec_ned: np.ndarray) -> np.ndarray:
 def flu_to_frd(vec_flu: np.ndarray) -> np.ndarray:
     """Body vector FLU -> FRD; also body angular rates (roll, pitch, yaw rate)."""
     v = np.asarray(vec_flu, dtype=float)
+    if v.shape == (3,):
+        x, y, z = v.tolist()
+        return np.array([x, -y, -z])
     return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
 
 
@@ -64,6 +74,13 @@ def rates_frd_to_flu(rates_frd_rad_s: np.ndarray) -> np.ndarray:
 def quat_normalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternion with w >= 0 (a canonical sign); raises ValueError on a zero or non-finite q."""
     q = np.asarray(q, dtype=float)
+    if q.shape == (4,):
+        w, x, y, z = q.tolist()
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        if not (math.isfinite(n) and n >= 1e-12):      # inf or nan in any component makes n so
+            raise ValueError(f"quaternion {q.tolist()} is zero or not finite; expected a non-zero (w, x, y, z)")
+        n = -n if w / n < 0.0 else n
+        return np.array([w / n, x / n, y / n, z / n])
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     if not np.all(np.isfinite(q)) or np.any(n < 1e-12):
         raise ValueError(f"quaternion {q.tolist()} is zero or not finite; expected a non-zero (w, x, y, z)")
@@ -73,8 +90,14 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
 
 def quat_multiply(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     """Hamilton product q1 * q2 (apply q2 first, then q1)."""
-    w1, x1, y1, z1 = np.moveaxis(np.asarray(q1, dtype=float), -1, 0)
-    w2, x2, y2, z2 = np.moveaxis(np.asarray(q2, dtype=float), -1, 0)
+    q1, q2 = np.asarray(q1, dtype=float), np.asarray(q2, dtype=float)
+    if q1.shape == (4,) and q2.shape == (4,):
+        w1, x1, y1, z1 = q1.tolist()
+        w2, x2, y2, z2 = q2.tolist()
+        return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                         w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    w1, x1, y1, z1 = np.moveaxis(q1, -1, 0)
+    w2, x2, y2, z2 = np.moveaxis(q2, -1, 0)
     return np.stack(
         [
             w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
@@ -94,7 +117,13 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrix (..., 3, 3) of a unit quaternion: v_world = R @ v_body."""
-    w, x, y, z = np.moveaxis(quat_normalize(q), -1, 0)
+    q = quat_normalize(q)
+    if q.shape == (4,):
+        w, x, y, z = q.tolist()
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    w, x, y, z = np.moveaxis(q, -1, 0)
     return np.stack(
         [
             np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
@@ -128,6 +157,12 @@ def quat_rotate(q: np.ndarray, vec: np.ndarray) -> np.ndarray:
     """Rotate a body vector into the world frame by unit quaternion q."""
     q = np.asarray(q, dtype=float)
     v = np.asarray(vec, dtype=float)
+    if q.shape == (4,) and v.shape == (3,):
+        w, ux, uy, uz = q.tolist()
+        vx, vy, vz = v.tolist()
+        tx, ty, tz = 2.0 * (uy * vz - uz * vy), 2.0 * (uz * vx - ux * vz), 2.0 * (ux * vy - uy * vx)
+        return np.array([vx + w * tx + (uy * tz - uz * ty), vy + w * ty + (uz * tx - ux * tz),
+                         vz + w * tz + (ux * ty - uy * tx)])
     u = q[..., 1:]
     w = q[..., :1]
     t = 2.0 * np.cross(u, v)
@@ -192,6 +227,9 @@ def yaw_ned_to_enu(yaw_ned_rad: float) -> float:
 def yaw_from_quat_enu_flu(q_enu_flu: np.ndarray) -> np.ndarray:
     """ENU yaw of the body x axis projected on the horizontal plane."""
     q = np.asarray(q_enu_flu, dtype=float)
+    if q.shape == (4,):
+        w, x, y, z = q.tolist()
+        return np.float64(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
     w, x, y, z = np.moveaxis(q, -1, 0)
     return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
@@ -204,6 +242,10 @@ def quat_from_yaw_enu(yaw_enu_rad: float) -> np.ndarray:
 def world_to_heading(vec_enu: np.ndarray, yaw_enu_rad: np.ndarray | float) -> np.ndarray:
     """World ENU vector -> heading frame (yaw-only FLU): rotate by -yaw about z."""
     v = np.asarray(vec_enu, dtype=float)
+    if v.shape == (3,) and np.ndim(yaw_enu_rad) == 0:
+        c, s = math.cos(yaw_enu_rad), math.sin(yaw_enu_rad)
+        x, y, z = v.tolist()
+        return np.array([c * x + s * y, -s * x + c * y, z])
     c, s = np.cos(yaw_enu_rad), np.sin(yaw_enu_rad)
     return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1], v[..., 2]], axis=-1)
 
@@ -211,5 +253,9 @@ def world_to_heading(vec_enu: np.ndarray, yaw_enu_rad: np.ndarray | float) -> np
 def heading_to_world(vec_heading: np.ndarray, yaw_enu_rad: np.ndarray | float) -> np.ndarray:
     """Heading frame (yaw-only FLU) -> world ENU: rotate by +yaw about z."""
     v = np.asarray(vec_heading, dtype=float)
+    if v.shape == (3,) and np.ndim(yaw_enu_rad) == 0:
+        c, s = math.cos(yaw_enu_rad), math.sin(yaw_enu_rad)
+        x, y, z = v.tolist()
+        return np.array([c * x - s * y, s * x + c * y, z])
     c, s = np.cos(yaw_enu_rad), np.sin(yaw_enu_rad)
     return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1], v[..., 2]], axis=-1)

@@ -160,6 +160,7 @@ class OnnxPolicy:
         self._h = np.zeros((1, 1, self._hidden), np.float32)
         self._c = np.zeros((1, 1, self._hidden), np.float32)
         self._image_shape = manifest.graphs["encoder"].inputs[0].shape  # (1, 1, H, W)
+        self._latent_dim = manifest.graphs["encoder"].outputs[0].shape[-1]
         self.act_max = np.asarray(manifest.action.scale, np.float64)
 
     # ------------------------------------------------------------------------------------------ loading
@@ -185,7 +186,9 @@ class OnnxPolicy:
         if fused and not has_step:
             raise PolicyLoadError(f"{root}: fused=True but the manifest lists no step.onnx")
         use_fused = has_step if fused is None else bool(fused)
-        roles = ["step"] if use_fused else ["encoder", "memory", "policy"]
+        # The three graphs are loaded even with the fused one: a flight encodes each frame as it arrives
+        # (encode) and steps the memory and policy at the policy rate (step_encoded).
+        roles = ["step", "encoder", "memory", "policy"] if use_fused else ["encoder", "memory", "policy"]
         if "decoder" in manifest.graphs:
             roles.append("decoder")
         providers = choose_providers(cfg.providers)
@@ -225,6 +228,8 @@ class OnnxPolicy:
         x_t = np.zeros(self._x_dim, np.float32)
         for _ in range(max(0, int(steps))):
             out = self.step(depth, x_t)
+            if self.fused:        # the split graphs too: a flight runs those (encode, step_encoded)
+                self.step_encoded(self.encode(depth), x_t)
         if steps > 0 and "decoder" in self._s:
             self.reconstruct(out.z_t)
         self.reset()
@@ -254,20 +259,45 @@ class OnnxPolicy:
         self._c = np.zeros((1, 1, self._hidden), np.float32)
 
     def _inputs(self, depth_u8: np.ndarray, x_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self._image(depth_u8), self._state(x_t)
+
+    def _image(self, depth_u8: np.ndarray, what: str = "policy.step") -> np.ndarray:
         d = depth_u8
         if not isinstance(d, np.ndarray) or d.dtype != np.uint8 or d.shape != self._image_shape[2:]:
             got = f"{d.dtype}{list(d.shape)}" if isinstance(d, np.ndarray) else type(d).__name__
-            raise PolicyInputError(f"policy.step: depth_u8 must be uint8{list(self._image_shape[2:])} from "
+            raise PolicyInputError(f"{what}: depth_u8 must be uint8{list(self._image_shape[2:])} from "
                                    f"mavrl_deploy.depth.preprocess_depth; got {got}")
+        if not d.flags.c_contiguous:
+            d = np.ascontiguousarray(d)
+        return d.reshape(self._image_shape)
+
+    def _state(self, x_t: np.ndarray) -> np.ndarray:
         x = np.asarray(x_t, dtype=np.float32)
         if x.shape != (self._x_dim,):
             raise PolicyInputError(f"policy.step: x_t must have shape ({self._x_dim},) (observation.compute_x_t); "
                                    f"got {x.shape}")
         if not np.isfinite(x).all():
             raise PolicyInputError(f"policy.step: x_t is not finite: {x.tolist()}")
-        if not d.flags.c_contiguous:
-            d = np.ascontiguousarray(d)
-        return d.reshape(self._image_shape), x.reshape(1, self._x_dim)
+        return x.reshape(1, self._x_dim)
+
+    def encode(self, depth_u8: np.ndarray) -> np.ndarray:
+        """The encoder alone: depth (256,256) uint8 -> z_vae (64,) float32, the VAE mean; the memory is untouched.
+
+        With step_encoded this splits a tick in two, so that a pipeline encodes each frame as it arrives (the
+        flight loop's depth worker) and steps the memory and policy at the policy rate on the newest code:
+        encode + step_encoded = step (the same graphs; the fused step.onnx agrees to export's parity bound)."""
+        (z_vae,) = self._s["encoder"].run(None, {"depth_u8": self._image(depth_u8, "policy.encode")})
+        if not math.isfinite(float(z_vae.sum())):
+            raise NonFiniteOutputError("encoder", "z_vae")
+        return z_vae[0]
+
+    def step_encoded(self, z_vae: np.ndarray, x_t: np.ndarray) -> PolicyStep:
+        """One tick on an encoded image (encode's z_vae (64,)) + x_t (7,) -> action and latents; advances the memory."""
+        z = np.asarray(z_vae, dtype=np.float32)
+        if z.shape != (self._latent_dim,):
+            raise PolicyInputError(f"policy.step_encoded: z_vae must have shape ({self._latent_dim},) (encode); "
+                                   f"got {z.shape}")
+        return self._memory_and_policy(z.reshape(1, self._latent_dim), self._state(x_t), ())
 
     def step(self, depth_u8: np.ndarray, x_t: np.ndarray) -> PolicyStep:
         """One tick: depth (256,256) uint8 + x_t (7,) -> action and latents; advances the memory."""
@@ -279,13 +309,20 @@ class OnnxPolicy:
                       ("step", "action", action))
         else:
             (z_vae,) = self._s["encoder"].run(None, {"depth_u8": image})
-            feeds = {"z_vae": z_vae, "h_in": self._h, "c_in": self._c}
-            if self._memory_takes_x:
-                feeds["x_t"] = x
-            z_t, h, c = self._s["memory"].run(None, feeds)
-            action, action_raw = self._s["policy"].run(None, {"z_t": z_t, "x_t": x})
-            checks = (("encoder", "z_vae", z_vae), ("memory", "z_t", z_t), ("memory", "h_out", h),
-                      ("memory", "c_out", c), ("policy", "action", action))
+            return self._memory_and_policy(z_vae, x, (("encoder", "z_vae", z_vae),))
+        return self._finish(action, action_raw, z_t, z_vae, h, c, checks)
+
+    def _memory_and_policy(self, z_vae: np.ndarray, x: np.ndarray, checks: tuple) -> PolicyStep:
+        feeds = {"z_vae": z_vae, "h_in": self._h, "c_in": self._c}
+        if self._memory_takes_x:
+            feeds["x_t"] = x
+        z_t, h, c = self._s["memory"].run(None, feeds)
+        action, action_raw = self._s["policy"].run(None, {"z_t": z_t, "x_t": x})
+        checks = (*checks, ("memory", "z_t", z_t), ("memory", "h_out", h), ("memory", "c_out", c),
+                  ("policy", "action", action))
+        return self._finish(action, action_raw, z_t, z_vae, h, c, checks)
+
+    def _finish(self, action, action_raw, z_t, z_vae, h, c, checks) -> PolicyStep:
         # NaN and Inf propagate through a sum: one cheap test per tick, the per-output test only when it trips
         # (a finite overflow of the sum then passes).
         if not math.isfinite(float(action.sum()) + float(z_t.sum()) + float(h.sum()) + float(c.sum())):

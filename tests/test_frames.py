@@ -108,3 +108,29 @@ def test_heading_frame_hand_case():
 def test_wrap_angle_range():
     assert frames.wrap_angle(np.pi) == pytest.approx(-np.pi)
     assert frames.wrap_angle(3 * np.pi / 2) == pytest.approx(-np.pi / 2)
+
+
+@given(st.lists(quat, min_size=2, max_size=2), vec3, angle)
+def test_the_single_vector_paths_agree_with_the_batched_ones(qs, v, yaw):
+    """One quaternion or vector takes a scalar path (the flight loop's hot case): same numbers as a batch of one."""
+    q1, q2 = qs
+    one = lambda f, *a: f(*(np.asarray(x)[None] for x in a))[0]  # noqa: E731 - the batched form of f(*a)
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)  # noqa: E731
+    raw = q1 * -3.0
+    close(frames.quat_normalize(raw), one(frames.quat_normalize, raw))
+    close(frames.quat_multiply(q1, q2), one(frames.quat_multiply, q1, q2))
+    close(frames.quat_rotate(q1, v), one(frames.quat_rotate, q1, v))
+    close(frames.quat_to_matrix(q1), one(frames.quat_to_matrix, q1))
+    close(frames.yaw_from_quat_enu_flu(q1), one(frames.yaw_from_quat_enu_flu, q1))
+    close(frames.enu_to_ned(v), one(frames.enu_to_ned, v))
+    close(frames.flu_to_frd(v), one(frames.flu_to_frd, v))
+    close(frames.world_to_heading(v, yaw), frames.world_to_heading(v[None], np.array([yaw]))[0])
+    close(frames.heading_to_world(v, yaw), frames.heading_to_world(v[None], np.array([yaw]))[0])
+    assert frames.quat_normalize(raw)[0] >= 0.0
+
+
+@pytest.mark.parametrize("bad", [[0.0, 0.0, 0.0, 0.0], [np.nan, 0.0, 0.0, 1.0], [np.inf, 0.0, 0.0, 0.0]])
+def test_a_single_degenerate_quaternion_is_refused_like_a_batch(bad):
+    for q in (np.array(bad), np.array([bad])):
+        with pytest.raises(ValueError, match="zero or not finite"):
+            frames.quat_normalize(q)

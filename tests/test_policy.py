@@ -120,6 +120,28 @@ def test_step_matches_torch_with_memory_carried(exported, fused):
     np.testing.assert_allclose(out.z_vae, mu, atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("fused", [False, True], ids=["split", "fused"])
+def test_encode_then_step_encoded_is_one_step(exported, fused):
+    """The flight loop's split tick (the depth worker encodes each frame, the policy step steps the memory on the
+    code) flies what step() flies, with the memory carried the same."""
+    folder = exported[0]
+    whole, split = OnnxPolicy.load(folder, CPU_CFG, fused=fused), OnnxPolicy.load(folder, CPU_CFG, fused=fused)
+    depth, x = _sequence(steps=12, seed=4)
+    for t in range(len(depth)):
+        a, z = whole.step(depth[t], x[t]), split.encode(depth[t])
+        b = split.step_encoded(z, x[t])
+        assert z.shape == (64,) and z.dtype == np.float32
+        tol = 1e-5 if fused else 0.0           # the fused graph against the three graphs: float rounding only
+        np.testing.assert_allclose(b.action.accel_heading_m_s2, a.action.accel_heading_m_s2, atol=tol, rtol=0)
+        np.testing.assert_allclose(b.z_t, a.z_t, atol=tol, rtol=0)
+        np.testing.assert_allclose(b.z_vae, a.z_vae, atol=tol, rtol=0)
+        np.testing.assert_allclose(split.state[0], whole.state[0], atol=tol, rtol=0)
+    with pytest.raises(PolicyInputError, match="z_vae must have shape"):
+        split.step_encoded(np.zeros(63, np.float32), x[0])
+    with pytest.raises(PolicyInputError, match="policy.encode: depth_u8"):
+        split.encode(np.zeros((128, 128), np.uint8))
+
+
 def test_memory_is_carried_and_reset_clears_it(exported):
     pol = OnnxPolicy.load(exported[0], CPU_CFG)
     depth, x = _sequence(steps=8)

@@ -3,8 +3,9 @@
 The flight loop's tick must stay within a few milliseconds (issue 8: policy tick + MPC + send, p99 <= 5 ms),
 and mapping an 848x480 D435i frame onto the 256x256 network view costs 2-5 ms on a small CPU. So the
 worker polls the source (a `DepthSource`: `latest()` never blocks) every `poll_s`, and when a new frame
-appears runs `depth.preprocess_depth` on it and publishes a `PreparedDepth` (the frame, its network
-image, or why the frame is unusable). The loop reads two references, both swapped atomically:
+appears runs `depth.preprocess_depth` on it (and, with `encode`, the policy's encoder: see flight.py) and
+publishes a `PreparedDepth` (the frame, its network image and code, or why the frame is unusable). The loop
+reads two references, both swapped atomically:
 - `latest()`: the newest raw frame seen (the supervisor's depth age, the log's /depth);
 - `prepared()`: the newest preprocessed frame, with its own frame and so its own exposure stamp, so the
   policy's x_t is computed at the time of the image it actually sees (at most one frame older than
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import bisect
 import collections
+import itertools
 import logging
 import threading
 import time
@@ -44,6 +46,9 @@ POLL_S = 0.002
 JOIN_TIMEOUT_S = 2.0
 # Preprocessing times kept (a bounded memory over long flights).
 MAX_SAMPLES = 100_000
+# The gate's slack for a frame: the slowest of this many recent preparations, and a guess before the first.
+PREP_HISTORY = 10
+FIRST_PREP_GUESS_MS = 5.0
 # Attitude samples kept (50 Hz telemetry: 2 s, far more than a camera's latency).
 ATTITUDE_SAMPLES = 100
 # A frame whose exposure the telemetry has not reached yet waits this many polls at most (then the newest
@@ -97,15 +102,23 @@ class PreparedDepth:
     image_u8: np.ndarray | None
     error: str | None
     prep_ms: float
+    z_vae: np.ndarray | None = None              # the encoder's code of image_u8 (with `encode`), else None
+    encode_error: Exception | None = None        # what `encode` raised (a non-finite encoder output)
 
 
 class DepthWorker:
     """Newest raw and newest preprocessed depth frame from `source` (see the module docstring)."""
 
     def __init__(self, source, spec, *, threaded: bool = True, preprocess: bool = True, poll_s: float = POLL_S,
-                 camera_rotation: Callable[[float, bool], np.ndarray | None] | None = None) -> None:
-        """camera_rotation(stamp_s, wait) -> q_enu_cam (optical frame -> ENU) or None: re-level every frame."""
+                 camera_rotation: Callable[[float, bool], np.ndarray | None] | None = None, gate=None,
+                 encode: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+        """camera_rotation(stamp_s, wait) -> q_enu_cam (optical frame -> ENU) or None: re-level every frame.
+        gate: the flight loop's tick_gate.TickGate; the thread prepares a frame only in a slack long enough.
+        encode(image_u8) -> z_vae (policy.OnnxPolicy.encode): run on every prepared image, so the loop's policy
+        step only steps the memory (step_encoded)."""
         self.source = source
+        self.gate = gate
+        self.encode = encode
         self.spec = spec
         self.camera_rotation = camera_rotation
         self._pending: DepthFrame | None = None
@@ -157,11 +170,16 @@ class DepthWorker:
 
     def _run(self) -> None:
         while not self._stop.is_set():
-            if not self._poll_once():
+            if not self._poll_once(threaded=True):
                 self._stop.wait(self.poll_s)
 
-    def _poll_once(self) -> bool:
-        """True when a new frame was taken (and prepared)."""
+    def _slack_needed_s(self) -> float:
+        """What a frame is expected to take: the slowest of the last few (2x the first one's guess before any)."""
+        recent = list(itertools.islice(reversed(self.prep_ms), PREP_HISTORY))
+        return (max(recent) if recent else FIRST_PREP_GUESS_MS) * 1e-3
+
+    def _poll_once(self, threaded: bool = False) -> bool:
+        """True when a new frame was taken (and prepared); threaded: in the worker's thread (the gate applies)."""
         try:
             frame = self.source.latest()
         except Exception as exc:  # a broken driver: the frames stop getting newer (stale depth), the loop goes on
@@ -185,6 +203,8 @@ class DepthWorker:
             q_cam = self.camera_rotation(self._pending.stamp_s, self._pending_polls <= ATTITUDE_WAIT_POLLS)
             if q_cam is None:
                 return False
+        if threaded and self.gate is not None:
+            self.gate.wait(self._slack_needed_s())
         self._prepared = self._prepare(self._pending, q_cam)
         self._pending = None
         return True
@@ -202,9 +222,15 @@ class DepthWorker:
         except (ValueError, TypeError, AttributeError) as exc:   # wrong size / dtype / not an array: the camera is broken
             image, error = None, str(exc)
             self.errors += 1
+        z_vae, encode_error = None, None
+        if image is not None and self.encode is not None:
+            try:
+                z_vae = self.encode(image)
+            except Exception as exc:   # NaN/Inf from the encoder: the loop's policy step fails safe on it
+                encode_error = exc
         ms = (time.perf_counter() - t0) * 1e3
         self.prep_ms.append(ms)
-        return PreparedDepth(frame, image, error, ms)
+        return PreparedDepth(frame, image, error, ms, z_vae, encode_error)
 
 
 __all__ = ["AttitudeHistory", "DepthWorker", "PreparedDepth", "POLL_S"]
