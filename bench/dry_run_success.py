@@ -12,8 +12,11 @@ dry_run_success >= 16/20 and no more than 2 below it.
 Figures (one name=value line each, also in bench/results/dry_run_success.json):
   dry_run_success=K/N, dry_run_mean_speed_m_s= (path / time over the arrived runs), kinematic_success=K/N
   (success rate x N), success_gap= (kinematic - dry-run, in maps), dry_run_vs_kinematic_ratio=,
-  tick_ms_p50= / tick_ms_p99= (policy tick + MPC + send, every tick of the avoid phases, read back from the
-  MCAP logs), mpc_fallbacks=, overruns=.
+  tick_ms_p50= / tick_ms_p99= (the loop's whole tick: telemetry, supervisor, policy step, MPC and send, every
+  tick of the avoid phases, read back from the MCAP logs; the policy step is the LSTM and actor on the newest
+  frame's code, the VAE encoder having run on the frame's arrival in the depth worker, see flight.py),
+  mpc_fallbacks=, overruns=, host_steal_pct= (the share of CPU time the VM's host took from it during the
+  flights, /proc/stat: wall-clock tick times include those stalls, tick_cpu_ms_p99 does not).
 
 A dry run is real time (take-off, ~30 m at the policy's speed, landing): about 45 s a map, so the default
 20 maps take ~15 minutes; `--maps 2` is the short form. On a machine too loaded for the sim to keep real time
@@ -45,6 +48,16 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
 RESULTS = REPO_ROOT / "bench" / "results" / "dry_run_success.json"
+
+
+def cpu_steal_jiffies() -> tuple[int, int] | None:
+    """(steal, total) jiffies over all CPUs since boot from /proc/stat (Linux; None elsewhere): a VM's host stalls."""
+    try:
+        with open("/proc/stat") as f:
+            fields = [int(v) for v in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    return fields[7], sum(fields)
 
 
 def avoid_tick_ms(log_path: Path, field: str = "tick_ms") -> list[float]:
@@ -129,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
               for i in range(args.maps)]
     out = Path(args.out)
     t_start = time.monotonic()
+    steal0 = cpu_steal_jiffies()
     runs, ticks, cpu = [], [], []
     for i, world in enumerate(worlds):
         folder = out / f"map{i:02d}-seed{world.seed}"
@@ -144,6 +158,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[{i + 1}/{args.maps}] seed {world.seed} r {world.poisson_radius_m:.2f} m: {s.outcome}, "
               f"{s.mean_speed_m_s:.2f} m/s, closest obstacle {s.min_clearance_m:.2f} m (about {left / 60:.0f} min left)",
               flush=True)
+    steal1 = cpu_steal_jiffies()
+    steal_pct = (100.0 * (steal1[0] - steal0[0]) / max(steal1[1] - steal0[1], 1)
+                 if steal0 is not None and steal1 is not None else math.nan)
     arrived = [r for r in runs if r["outcome"] == "arrived"]
     k = len(arrived)
     n = args.maps
@@ -162,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
         "tick_ms_p99": float(np.percentile(ticks, 99)) if ticks else math.nan,
         "tick_cpu_ms_p50": float(np.percentile(cpu, 50)) if cpu else math.nan,
         "tick_cpu_ms_p99": float(np.percentile(cpu, 99)) if cpu else math.nan,
+        "host_steal_pct": steal_pct,
         "loop_starved_events": int(sum(sum(": loop_starved:" in e for e in r["events"]) for r in runs)),
         "mpc_fallbacks": int(sum(r["mpc_fallbacks"] for r in runs)),
         "overruns": int(sum(r["overruns"] for r in runs)),

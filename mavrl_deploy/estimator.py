@@ -71,12 +71,13 @@ class StateEstimate:
 def integrate_attitude(q_enu_flu: np.ndarray, rates_flu_rad_s: np.ndarray, dt_s: float) -> np.ndarray:
     """Carry a body->world quaternion forward by constant body rates for dt_s (exact for constant
     rates: q(t+dt) = q (x) exp(w dt / 2), the body-frame rotation applied on the right)."""
-    w = np.asarray(rates_flu_rad_s, dtype=float)
-    angle = float(np.linalg.norm(w)) * dt_s
+    wx, wy, wz = np.asarray(rates_flu_rad_s, dtype=float).tolist()
+    rate = math.sqrt(wx * wx + wy * wy + wz * wz)
+    angle = rate * dt_s
     if abs(angle) < 1e-12:
         return np.asarray(q_enu_flu, dtype=float)
-    axis = w / np.linalg.norm(w)
-    dq = np.concatenate([[math.cos(angle / 2.0)], math.sin(angle / 2.0) * axis])
+    s = math.sin(angle / 2.0) / rate
+    dq = np.array([math.cos(angle / 2.0), s * wx, s * wy, s * wz])
     return frames.quat_normalize(frames.quat_multiply(q_enu_flu, dq))
 
 
@@ -88,6 +89,13 @@ class Estimator:
         self._n = 3 if self.cfg.model == "ca" else 2         # states per axis
         dim = 3 * self._n
         self._kf = KalmanFilter(dim_x=dim, dim_z=6)
+        # where dt enters F and Q (per axis blocks), so _f/_q fill preallocated patterns (called every tick)
+        n, blocks = self._n, range(0, dim, self._n)
+        self._eye = np.eye(dim)
+        dt_at = [(b + i, b + i + 1) for b in blocks for i in range(n - 1)]
+        self._f_dt = tuple(np.array(dt_at).T)
+        self._f_half_dt2 = tuple(np.array([(b, b + 2) for b in blocks]).T) if n == 3 else None
+        self._q_blocks = tuple(np.array([(b + i, b + j) for b in blocks for i in range(n) for j in range(n)]).T)
         h = np.zeros((6, dim))
         for axis in range(3):
             h[axis, axis * self._n] = 1.0                      # position
@@ -113,13 +121,10 @@ class Estimator:
 
     def _f(self, dt: float) -> np.ndarray:
         """State transition, per axis [[1, dt], [0, 1]] (cv) or [[1, dt, dt^2/2], [0, 1, dt], [0, 0, 1]] (ca)."""
-        n = self._n
-        f = np.eye(3 * n)
-        for b in range(0, 3 * n, n):
-            f[b, b + 1] = dt
-            if n == 3:
-                f[b, b + 2] = 0.5 * dt * dt
-                f[b + 1, b + 2] = dt
+        f = self._eye.copy()
+        f[self._f_dt] = dt
+        if self._n == 3:
+            f[self._f_half_dt2] = 0.5 * dt * dt
         return f
 
     def _q(self, dt: float) -> np.ndarray:
@@ -132,10 +137,8 @@ class Estimator:
             g, var = np.array([0.5 * dt * dt, dt]), self.cfg.accel_noise_m_s2 ** 2
         else:
             g, var = np.array([0.5 * dt * dt, dt, 1.0]), self.cfg.jerk_noise_m_s3 ** 2
-        block = var * np.outer(g, g)
         q = np.zeros((3 * n, 3 * n))
-        for b in range(0, 3 * n, n):
-            q[b:b + n, b:b + n] = block
+        q[self._q_blocks] = np.tile((var * np.outer(g, g)).ravel(), 3)
         return q
 
     # -- input -------------------------------------------------------------------------------------
