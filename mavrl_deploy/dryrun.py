@@ -110,6 +110,7 @@ class DryRunSummary:
     tick_ms_p50: float
     tick_ms_p99: float
     avoid_tick_ms_p99: float
+    avoid_tick_cpu_ms_p99: float   # the same ticks' own CPU time: wall minus this is what others took
     overruns: int
     overrun_ms_max: float
     mpc_fallbacks: int
@@ -125,7 +126,8 @@ class DryRunSummary:
             f"{self.mean_speed_m_s:.2f} m/s, max speed {self.max_speed_m_s:.2f} m/s, closest obstacle "
             f"{self.min_clearance_m:.2f} m",
             f"loop: tick p50 {self.tick_ms_p50:.2f} ms, p99 {self.tick_ms_p99:.2f} ms (avoid phase p99 "
-            f"{self.avoid_tick_ms_p99:.2f} ms), overruns {self.overruns} (worst {self.overrun_ms_max:.1f} ms), "
+            f"{self.avoid_tick_ms_p99:.2f} ms, CPU p99 {self.avoid_tick_cpu_ms_p99:.2f} ms), overruns {self.overruns} "
+            f"(worst {self.overrun_ms_max:.1f} ms), "
             f"MPC fallbacks {self.mpc_fallbacks}, policy failures {self.policy_failures}",
         ]
 
@@ -175,6 +177,7 @@ def summarize(result: FlightResult, world, goal_enu_m, radius_m: float, crashed:
         max_speed_m_s=float(speeds[sel].max()) if sel.any() else (float(speeds.max()) if len(speeds) else math.nan),
         min_clearance_m=clearance, final_goal_distance_m=final_d,
         tick_ms_p50=st["tick_ms_p50"], tick_ms_p99=st["tick_ms_p99"], avoid_tick_ms_p99=st["avoid_tick_ms_p99"],
+        avoid_tick_cpu_ms_p99=st.get("avoid_tick_cpu_ms_p99", math.nan),
         overruns=st["overruns"], overrun_ms_max=st["overrun_ms_max"], mpc_fallbacks=st["mpc_fallbacks"],
         policy_failures=st["policy_failures"], events=tuple(str(e) for e in result.events))
 
