@@ -673,19 +673,16 @@ class FlightLoop:
         if self._depth_problem is not None:     # the newest frame is garbage (safety.depth_frame_problem): no step
             return
         x_t = compute_x_t_from_world_velocity(est.pos_enu_m, est.vel_enu_m_s, est.yaw_enu_rad, self.goal_enu_m)
+        if prepared.encode_error is not None:   # the depth worker's encoder call failed on this frame
+            self._policy_failed(now, f"encoder: {prepared.encode_error}")
+            return
         try:
-            if prepared.encode_error is not None:
-                raise prepared.encode_error
             if prepared.z_vae is not None:      # encoded by the depth worker as the frame arrived
                 step = self.policy.step_encoded(prepared.z_vae, x_t)
             else:
                 step = self.policy.step(image, x_t)
         except (NonFiniteOutputError, PolicyInputError) as exc:
-            self.stats.policy_failures += 1
-            if self._policy_ok:
-                self.log.log_text(now, f"policy: {exc}", level=3)
-            self._policy_ok = False
-            self._action = PolicyAction(np.zeros(3), 0.0)
+            self._policy_failed(now, str(exc))
             return
         self._policy_ok = True
         self._action = step.action
@@ -699,6 +696,14 @@ class FlightLoop:
         self.log.log_state(est)
         self.log.log_observation(frame.stamp_s, x_t)
         self.log.log_action(frame.stamp_s, step.action, step.action_raw)
+
+    def _policy_failed(self, now: float, why: str) -> None:
+        """No action from this step: the supervisor sees policy_ok False and brakes (safety.py)."""
+        self.stats.policy_failures += 1
+        if self._policy_ok:
+            self.log.log_text(now, f"policy: {why}", level=3)
+        self._policy_ok = False
+        self._action = PolicyAction(np.zeros(3), 0.0)
 
     def _decode(self, z_t: np.ndarray) -> np.ndarray:
         r = self.policy.reconstruct(z_t)

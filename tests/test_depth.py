@@ -249,6 +249,32 @@ def test_depth_worker_sync_mode_and_relay_only():
     assert relay.latest() is frames[0] and relay.prepared() is None
 
 
+def test_depth_worker_encodes_each_prepared_frame_and_keeps_an_encoder_error_on_the_frame():
+    """With `encode` (the flight loop passes OnnxPolicy.encode) each prepared image carries its code; an encoder that
+    raises (NaN output) marks that frame, which the loop's policy step turns into a brake."""
+    from mavrl_deploy.sensors.worker import DepthWorker
+
+    frames = _frames(2)
+    calls = []
+
+    def encode(image):
+        calls.append(image)
+        if len(calls) == 2:
+            raise RuntimeError("encoder.onnx output 'z_vae' is not finite")
+        return np.full(64, float(image.mean()), np.float32)
+
+    w = DepthWorker(ListSource(frames), DEFAULT_SPEC, threaded=False, encode=encode)
+    w.source.advance()
+    w.sync()
+    p = w.prepared()
+    assert p.encode_error is None and p.z_vae.shape == (64,) and calls[0] is p.image_u8
+    w.source.advance()
+    w.sync()
+    p = w.prepared()
+    assert p.frame is frames[1] and p.z_vae is None and "not finite" in str(p.encode_error)
+    assert p.image_u8 is not None and p.error is None        # the frame itself was fine
+
+
 def _relevel_by_rays(d, k, q):
     """relevel_depth's definition pixel by pixel: each level ray -> the source pixel on it -> that point's level depth."""
     r_cam = quat_to_matrix(q)

@@ -174,7 +174,7 @@ class DepthWorker:
                 self._stop.wait(self.poll_s)
 
     def _slack_needed_s(self) -> float:
-        """What a frame is expected to take: the slowest of the last few (2x the first one's guess before any)."""
+        """What a frame is expected to take: the slowest of the last few (FIRST_PREP_GUESS_MS before any)."""
         recent = list(itertools.islice(reversed(self.prep_ms), PREP_HISTORY))
         return (max(recent) if recent else FIRST_PREP_GUESS_MS) * 1e-3
 
@@ -226,7 +226,7 @@ class DepthWorker:
         if image is not None and self.encode is not None:
             try:
                 z_vae = self.encode(image)
-            except Exception as exc:   # NaN/Inf from the encoder: the loop's policy step fails safe on it
+            except Exception as exc:   # NaN/Inf (or any error) from the encoder: the loop's policy step brakes on it
                 encode_error = exc
         ms = (time.perf_counter() - t0) * 1e3
         self.prep_ms.append(ms)
