@@ -214,7 +214,8 @@ class OnnxPolicy:
             log.warning("policy: asked for %s but the session runs on %s (the provider failed to initialise)",
                         providers[0], actual[0])
         log.info("policy: %s loaded from %s on %s (%s)", manifest.name, root, ", ".join(actual),
-                 "fused step.onnx" if use_fused else "encoder+memory+policy")
+                 "step(): fused step.onnx, encode/step_encoded: encoder+memory+policy" if use_fused
+                 else "encoder+memory+policy")
         policy = cls(root, manifest, sessions, actual, use_fused)
         try:
             policy.warm_up(warmup_steps)
