@@ -16,6 +16,7 @@ import dataclasses
 import json
 import math
 import os
+import random
 import shutil
 import signal
 import socket
@@ -40,6 +41,9 @@ SIM_START_TIMEOUT_S = 90.0
 SIM_NICE = 5
 # Sim time past the end of the flight that fly_lockstep keeps stepping (so tests see where it settles).
 SETTLE_S = 3.0
+# free_udp_port draws from the SPAN ports below the ephemeral range, up to TRIES times.
+FREE_PORT_SPAN = 12000
+FREE_PORT_TRIES = 200
 # Lockstep: the largest MPC solve deadline the config allows (MpcConfig.solve_deadline_ms's range).
 LOCKSTEP_MPC_DEADLINE_MS = 50.0
 MODEL_MISSING_HELP = ("the model folder {path} does not exist (no manifest.json). Train and export one:\n"
@@ -53,10 +57,32 @@ class DryRunError(RuntimeError):
 
 
 def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that nobody holds right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+    """A UDP port on 127.0.0.1 that nobody holds right now, drawn below the kernel's ephemeral range.
+
+    The caller binds it a moment later, after the sim has bound its own listen socket to port 0: a port from the
+    ephemeral range could be handed to the sim in between (seen once in CI: "Address already in use")."""
+    lo = _ephemeral_port_low()
+    rng = random.Random()
+    for _ in range(FREE_PORT_TRIES):
+        port = rng.randrange(max(1024, lo - FREE_PORT_SPAN), lo)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:   # everything below taken: any free port
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def _ephemeral_port_low() -> int:
+    """The first port the kernel hands out for bind(port 0) (Linux: ip_local_port_range; 32768 elsewhere)."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            return max(int(f.read().split()[0]), 1024 + FREE_PORT_SPAN // 4)
+    except (OSError, ValueError, IndexError):
+        return 32768
 
 
 def config_to_toml(cfg: DroneConfig) -> str:

@@ -118,6 +118,18 @@ def test_two_process_mission_takeoff_goal_landing(flight_models, mission, tmp_pa
     assert np.max(np.diff(rate_t)) < 0.25     # never a gap near PX4's 1 s offboard-loss timeout
 
 
+
+def test_free_udp_port_is_bindable_and_below_the_ephemeral_range():
+    """The sim binds port 0 before the link binds this one: an ephemeral port could be handed to the sim first."""
+    import socket
+
+    from mavrl_deploy.dryrun import _ephemeral_port_low, free_udp_port
+
+    ports = {free_udp_port() for _ in range(20)}
+    assert all(1024 <= p < _ephemeral_port_low() for p in ports) and len(ports) > 1
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", ports.pop()))
+
 @pytest.mark.integration
 def test_lockstep_dry_run_flies_the_same_mission_in_one_process(flight_models, mission, tmp_path):
     """`mavrl dry-run --lockstep`: the sim in the daemon's process, stepped while the loop waits; the same outputs

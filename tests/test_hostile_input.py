@@ -51,9 +51,9 @@ def cfg():
 
 
 def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    from mavrl_deploy.dryrun import free_udp_port  # below the ephemeral range the sims' port-0 sockets draw from
+
+    return free_udp_port()
 
 
 def _hostile_datagrams(rng: random.Random, n: int, valid_frames: list[bytes]) -> list[bytes]:
