@@ -283,13 +283,13 @@ class FlightLoop:
         self.estimator = Estimator(cfg.estimator)
         self.stats = LoopStats()
         self._depth_spec = policy.depth_spec
-        threaded = isinstance(clock, MonotonicClock) if depth_thread is None else bool(depth_thread)
+        self._real_time = isinstance(clock, MonotonicClock)
+        threaded = self._real_time if depth_thread is None else bool(depth_thread)
         # gravity_align: the worker re-levels each frame with the attitude at its exposure, from the telemetry
         self._attitudes = AttitudeHistory() if cfg.policy.gravity_align else None
         # the log writer and the depth worker do their work between ticks (tick_gate.py)
         self.gate = TickGate()
         self._next_tick_s = math.inf        # when run() starts the next tick (monotonic s; inf: unknown)
-        self._real_time = isinstance(clock, MonotonicClock)
         if hasattr(log_writer, "yield_to"):
             log_writer.yield_to(self.gate)
         self._depth = DepthWorker(depth_source, self._depth_spec, threaded=threaded, gate=self.gate,

@@ -32,6 +32,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from mavrl_deploy.clock import ManualClock, MonotonicClock  # noqa: E402
 from mavrl_deploy.config import LoggingConfig, load_sim_config  # noqa: E402
+from mavrl_deploy.dryrun import free_udp_port as _free_udp_port  # below the ephemeral range
 from mavrl_deploy.estimator import StateEstimate  # noqa: E402
 from mavrl_deploy.flightlog import FlightLogError, FlightLogReader, FlightLogWriter  # noqa: E402
 from mavrl_deploy.mavlink_link import LandedState, MavlinkLink, Telemetry, decode_mode, mavlink  # noqa: E402
@@ -50,10 +51,6 @@ def cfg():
     return load_sim_config()
 
 
-def _free_udp_port() -> int:
-    from mavrl_deploy.dryrun import free_udp_port  # below the ephemeral range the sims' port-0 sockets draw from
-
-    return free_udp_port()
 
 
 def _hostile_datagrams(rng: random.Random, n: int, valid_frames: list[bytes]) -> list[bytes]:

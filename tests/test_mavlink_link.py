@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 from mavrl_deploy import frames
 from mavrl_deploy.clock import MonotonicClock
 from mavrl_deploy.config import MavlinkConfig
+from mavrl_deploy.dryrun import free_udp_port as _free_udp_port  # below the ephemeral range
 from mavrl_deploy.mavlink_link import (
     CommandRejected,
     CommandTimeout,
@@ -183,10 +184,6 @@ def test_signing_key_file_rules(tmp_path):
 # --- a live link over UDP to a scripted autopilot --------------------------------------------------
 
 
-def _free_udp_port() -> int:
-    from mavrl_deploy.dryrun import free_udp_port  # below the ephemeral range the sims' port-0 sockets draw from
-
-    return free_udp_port()
 
 
 class ScriptedAutopilot(threading.Thread):

@@ -24,6 +24,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from mavrl_deploy.clock import ManualClock, MonotonicClock  # noqa: E402
 from mavrl_deploy.config import load_sim_config  # noqa: E402
+from mavrl_deploy.dryrun import free_udp_port as _free_udp_port  # below the ephemeral range
 from mavrl_deploy.mavlink_link import HeartbeatTimeout, MavlinkLink, SigningKeyError, mavlink  # noqa: E402
 from mavrl_deploy.records import RateThrustCommand  # noqa: E402
 from sim_bridge.autopilot import MODE_LOITER, MODE_POSCTL, SimAutopilot, px4_custom_mode  # noqa: E402
@@ -39,10 +40,6 @@ def cfg():
     return load_sim_config()
 
 
-def _free_udp_port() -> int:
-    from mavrl_deploy.dryrun import free_udp_port  # below the ephemeral range the sims' port-0 sockets draw from
-
-    return free_udp_port()
 
 
 def _key_file(tmp_path: Path, key: bytes = KEY, mode: int = 0o600, name: str = "mavlink.key") -> Path:
