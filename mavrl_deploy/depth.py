@@ -1,5 +1,5 @@
 """Raw z16 depth -> the network's 256x256 uint8 input: the ONE preprocessing used by training, sim,
-flight and fine-tuning (numpy + OpenCV only), plus the camera pose from the body attitude and the
+flight and fine-tuning (numpy + OpenCV, and one compiled loop: area_kernel.py), plus the camera pose from the body attitude and the
 optional gravity-aligned re-projection (DESIGN.md §4 "Tilt").
 
 The network's view is the training camera of the paper's reference code: a 256x256 pinhole with a
@@ -211,38 +211,6 @@ def _plan(intrinsics: CameraIntrinsics, spec: DepthPreprocessSpec) -> _Plan:
     return _Plan(intrinsics, spec)
 
 
-def _area_resample_into(v: np.ndarray, plan: _Plan, n: int, out: np.ndarray) -> None:
-    """Mean of the piecewise-constant image v (pixel (i, j) on [j, j+1] x [i, i+1]) over each network
-    pixel's box in source edge coordinates (outside v counts as fill), band applied, rounded into out.
-
-    The integral image of a piecewise-constant image is exactly bilinear inside each pixel, so box
-    integrals over fractional boxes are bilinear reads of cv2.integral: exact, ~1 ms a D435i frame.
-    """
-    h, w = v.shape
-    integral = _scratch("integral", (h + 1, w + 1), np.float64)
-    _cv2_into(cv2.integral(v, integral, cv2.CV_64F), integral)
-    # rows first (whole-row gathers are memcpy-fast), then columns; all in reused buffers
-    r0 = np.take(integral, plan.iy, axis=0, out=_scratch("r0", (n + 1, w + 1), np.float64), mode="clip")
-    r1 = np.take(integral, plan.iy + 1, axis=0, out=_scratch("r1", (n + 1, w + 1), np.float64), mode="clip")
-    r1 -= r0
-    r1 *= plan.fy
-    r0 += r1
-    c0 = np.take(r0, plan.ix, axis=1, out=_scratch("c0", (n + 1, n + 1), np.float64), mode="clip")
-    c1 = np.take(r0, plan.ix + 1, axis=1, out=_scratch("c1", (n + 1, n + 1), np.float64), mode="clip")
-    c1 -= c0
-    c1 *= plan.fx
-    c0 += c1
-    box = _scratch("box", (n, n), np.float64)
-    np.subtract(c0[1:, 1:], c0[:-1, 1:], out=box)
-    box -= c0[1:, :-1]
-    box += c0[:-1, :-1]
-    box *= plan.scale
-    box += plan.offset
-    np.rint(box, out=box)
-    np.clip(box, 0.0, 255.0, out=box)
-    np.copyto(out, box, casting="unsafe")
-
-
 def _check_depth(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, batched: bool) -> np.ndarray:
     d = np.asarray(depth_mm)
     want = (intrinsics.height_px, intrinsics.width_px)
@@ -282,11 +250,20 @@ def preprocess_depth_batch(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, d
             w = plan.band[part, None]
             out[:, part, :] = np.rint(lut[d[:, part, :]] * w + fill * (1.0 - w)).astype(np.uint8)
         return out
-    v = _scratch("v", d.shape[1:], np.float32)
+    from mavrl_deploy.area_kernel import area_resample     # numba: imported (and compiled) on first use
+
+    h, w = d.shape[1:]
+    integral = _scratch("integral", (h + 1, w + 1), np.float64)
+    corners = _scratch("corners", (n + 1, n + 1), np.float64)
     for i in range(d.shape[0]):
-        np.take(lut, d[i], out=v, mode="clip")
-        _area_resample_into(v, plan, n, out[i])
+        area_resample(d[i], lut, plan.iy, plan.fy, plan.ix, plan.fx, plan.scale, plan.offset, integral, corners, out[i])
     return out
+
+
+def warm_up() -> None:
+    """Compile the area kernel (or load numba's cached build: ~1 s, then ~0.1 s) before the first real frame."""
+    cam = CameraIntrinsics.from_fov(64, 48, 87.0)       # any camera that is not the network view itself
+    preprocess_depth(np.zeros((cam.height_px, cam.width_px), np.uint16), cam)
 
 
 def preprocess_depth(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, depth_scale_m: float = 0.001,

@@ -78,6 +78,34 @@ def test_area_filter_equals_cv2_inter_area_on_an_aligned_crop():
     assert np.mean(ours == np.rint(theirs)) > 0.99
 
 
+def _area_reference(depth_mm, intrinsics, spec, depth_scale_m=0.001):
+    """The numpy + cv2.integral path that area_kernel.py replaced: a table lookup, the integral image, bilinear
+    reads of it at the network pixels' fractional edges, the band's scale and fill offset, rounded."""
+    from mavrl_deploy.depth import _lut, _plan
+
+    plan, n = _plan(intrinsics, spec), spec.size_px
+    v = np.take(_lut(depth_scale_m, spec), depth_mm, mode="clip")
+    integral = cv2.integral(v, sdepth=cv2.CV_64F)
+    r0 = integral[plan.iy]
+    r0 = r0 + (integral[plan.iy + 1] - r0) * plan.fy
+    c0 = r0[:, plan.ix]
+    c0 = c0 + (r0[:, plan.ix + 1] - c0) * plan.fx
+    box = c0[1:, 1:] - c0[:-1, 1:] - c0[1:, :-1] + c0[:-1, :-1]
+    return np.clip(np.rint(box * plan.scale + plan.offset), 0.0, 255.0).astype(np.uint8)
+
+
+@pytest.mark.parametrize("spec", [DEFAULT_SPEC, DepthPreprocessSpec(invalid="near"), FULL], ids=["far", "near", "no-band"])
+def test_the_compiled_area_kernel_equals_the_numpy_reference_bit_for_bit(spec):
+    rng = np.random.default_rng(3)
+    for k in (D435I_848X480, D435I_640X480, CameraIntrinsics(300, 200, 150.0, 151.0, 149.2, 101.7)):
+        shape = (k.height_px, k.width_px)
+        frames = [rng.integers(0, 65535, shape).astype(np.uint16),                  # every raw value, far past the clip
+                  np.where(rng.random(shape) < 0.2, 0, rng.integers(100, 13000, shape)).astype(np.uint16),  # holes
+                  np.full(shape, 4321, np.uint16), np.zeros(shape, np.uint16)]
+        for d in frames:
+            np.testing.assert_array_equal(preprocess_depth(d, k, spec=spec), _area_reference(d, k, spec))
+
+
 def test_same_scene_through_the_training_camera_and_both_d435i_modes():
     """The acceptance test: one scene, three cameras, one picture (and a fixed centre square fails)."""
     w = generate_world(21, 3.0)

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import bisect
 import collections
-import itertools
+import functools
 import logging
 import threading
 import time
@@ -46,9 +46,14 @@ POLL_S = 0.002
 JOIN_TIMEOUT_S = 2.0
 # Preprocessing times kept (a bounded memory over long flights).
 MAX_SAMPLES = 100_000
-# The gate's slack for a frame: the slowest of this many recent preparations, and a guess before the first.
+# A frame is prepared in stages (re-level, preprocess, encode), each started only in a slack of the loop long
+# enough for it: the slowest of this many recent runs of that stage, and a guess before the first. Whole, a
+# frame (~6 ms on this machine's CPU, 9 ms at p90 under load) rarely fits the slack of a 100 Hz loop (~8 ms), so
+# a whole-frame wait gave up and ran into the next tick, where its OpenCV work took the loop's core (a 2-4 ms
+# wall-time stall in 20% of the avoid-phase ticks, session 6); each stage alone fits.
 PREP_HISTORY = 10
-FIRST_PREP_GUESS_MS = 5.0
+FIRST_STAGE_GUESS_MS = 2.0
+STAGES = ("relevel", "preprocess", "encode")
 # Attitude samples kept (50 Hz telemetry: 2 s, far more than a camera's latency).
 ATTITUDE_SAMPLES = 100
 # A frame whose exposure the telemetry has not reached yet waits this many polls at most (then the newest
@@ -128,13 +133,19 @@ class DepthWorker:
         self.poll_s = float(poll_s)
         self.frames = 0                 # new frames seen
         self.errors = 0                 # frames that could not be preprocessed
-        self.prep_ms: collections.deque = collections.deque(maxlen=MAX_SAMPLES)   # preprocessing time of each frame
+        self.prep_ms: collections.deque = collections.deque(maxlen=MAX_SAMPLES)   # preparation time of each frame
+        self._stage_ms = {stage: collections.deque(maxlen=PREP_HISTORY) for stage in STAGES}
         self._raw: DepthFrame | None = None
         self._prepared: PreparedDepth | None = None
         self._source_error: str | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._closed = False
+        self._frame_ms = 0.0
+        if preprocess:
+            from mavrl_deploy.depth import warm_up
+
+            warm_up()
 
     def start(self) -> DepthWorker:
         if self.threaded and self._thread is None and not self._closed:
@@ -173,10 +184,22 @@ class DepthWorker:
             if not self._poll_once(threaded=True):
                 self._stop.wait(self.poll_s)
 
-    def _slack_needed_s(self) -> float:
-        """What a frame is expected to take: the slowest of the last few (FIRST_PREP_GUESS_MS before any)."""
-        recent = list(itertools.islice(reversed(self.prep_ms), PREP_HISTORY))
-        return (max(recent) if recent else FIRST_PREP_GUESS_MS) * 1e-3
+    def _stage_slack_s(self, stage: str) -> float:
+        """What a stage is expected to take: the slowest of its last few runs (FIRST_STAGE_GUESS_MS before any)."""
+        recent = self._stage_ms[stage]
+        return (max(recent) if recent else FIRST_STAGE_GUESS_MS) * 1e-3
+
+    def _stage(self, stage: str, gated: bool, fn, *args):
+        """fn(*args), started (when gated) in a slack of the loop long enough for it; its time is recorded."""
+        if gated:
+            self.gate.wait(self._stage_slack_s(stage))
+        t0 = time.perf_counter()
+        try:
+            return fn(*args)
+        finally:
+            ms = (time.perf_counter() - t0) * 1e3
+            self._stage_ms[stage].append(ms)
+            self._frame_ms += ms
 
     def _poll_once(self, threaded: bool = False) -> bool:
         """True when a new frame was taken (and prepared); threaded: in the worker's thread (the gate applies)."""
@@ -203,21 +226,20 @@ class DepthWorker:
             q_cam = self.camera_rotation(self._pending.stamp_s, self._pending_polls <= ATTITUDE_WAIT_POLLS)
             if q_cam is None:
                 return False
-        if threaded and self.gate is not None:
-            self.gate.wait(self._slack_needed_s())
-        self._prepared = self._prepare(self._pending, q_cam)
+        self._prepared = self._prepare(self._pending, q_cam, gated=threaded and self.gate is not None)
         self._pending = None
         return True
 
-    def _prepare(self, frame: DepthFrame, q_enu_cam: np.ndarray | None = None) -> PreparedDepth:
+    def _prepare(self, frame: DepthFrame, q_enu_cam: np.ndarray | None = None, gated: bool = False) -> PreparedDepth:
         from mavrl_deploy.depth import preprocess_depth, relevel_depth
 
-        t0 = time.perf_counter()
+        self._frame_ms = 0.0            # the stages' own time, not the waits between them
         try:
             depth_mm = frame.depth_mm
             if q_enu_cam is not None:
-                depth_mm, _ = relevel_depth(depth_mm, frame.intrinsics, q_enu_cam)
-            image = preprocess_depth(depth_mm, frame.intrinsics, spec=self.spec)
+                depth_mm, _ = self._stage("relevel", gated, relevel_depth, depth_mm, frame.intrinsics, q_enu_cam)
+            image = self._stage("preprocess", gated, functools.partial(preprocess_depth, spec=self.spec), depth_mm,
+                                frame.intrinsics)
             error = None
         except (ValueError, TypeError, AttributeError) as exc:   # wrong size / dtype / not an array: the camera is broken
             image, error = None, str(exc)
@@ -225,12 +247,11 @@ class DepthWorker:
         z_vae, encode_error = None, None
         if image is not None and self.encode is not None:
             try:
-                z_vae = self.encode(image)
+                z_vae = self._stage("encode", gated, self.encode, image)
             except Exception as exc:   # NaN/Inf (or any error) from the encoder: the loop's policy step brakes on it
                 encode_error = exc
-        ms = (time.perf_counter() - t0) * 1e3
-        self.prep_ms.append(ms)
-        return PreparedDepth(frame, image, error, ms, z_vae, encode_error)
+        self.prep_ms.append(self._frame_ms)
+        return PreparedDepth(frame, image, error, self._frame_ms, z_vae, encode_error)
 
 
 __all__ = ["AttitudeHistory", "DepthWorker", "PreparedDepth", "POLL_S"]
