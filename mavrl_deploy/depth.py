@@ -1,6 +1,6 @@
 """Raw z16 depth -> the network's 256x256 uint8 input: the ONE preprocessing used by training, sim,
-flight and fine-tuning (numpy + OpenCV, and one compiled loop: area_kernel.py), plus the camera pose from the body attitude and the
-optional gravity-aligned re-projection (DESIGN.md §4 "Tilt").
+flight and fine-tuning (numpy + OpenCV, and one compiled loop: area_kernel.py), plus the camera pose
+from the body attitude and the optional gravity-aligned re-projection (DESIGN.md §4 "Tilt").
 
 The network's view is the training camera of the paper's reference code: a 256x256 pinhole with a
 70 deg horizontal field, square pixels (`DepthPreprocessSpec.target_intrinsics`). Every source camera
@@ -250,7 +250,8 @@ def preprocess_depth_batch(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, d
             w = plan.band[part, None]
             out[:, part, :] = np.rint(lut[d[:, part, :]] * w + fill * (1.0 - w)).astype(np.uint8)
         return out
-    from mavrl_deploy.area_kernel import area_resample     # numba: imported (and compiled) on first use
+    from mavrl_deploy.area_kernel import area_resample  # numba: imported (and compiled) on first use
+
 
     h, w = d.shape[1:]
     integral = _scratch("integral", (h + 1, w + 1), np.float64)

@@ -53,6 +53,11 @@ mavlink = mavutil.mavlink
 
 # A flood of messages (or random bytes) must not hold the flight loop inside poll().
 MAX_MESSAGES_PER_POLL = 2000
+# Streams PX4's companion link sends that Telemetry does not read (HIGHRES_IMU ~45 Hz, PX4_BEHAVIOUR.md; ALTITUDE and
+# ATTITUDE_TARGET, 10 Hz from mavrl sim): each costs the loop a full pymavlink decode. Not GLOBAL_POSITION_INT or VFR_HUD, which a
+# ground station sharing a router's endpoint would miss on its map and HUD.
+UNREAD_STREAMS = (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ALTITUDE,
+                  mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET)
 # Snapshots held for the caller while a blocking call polls (about 2 s of PX4's streams).
 MAX_CARRIED_SNAPSHOTS = 500
 # The autopilot's clock may run slower than ours by at most this much (s per s): PX4 SITL in the
@@ -740,6 +745,8 @@ class MavlinkLink:
         self._next_heartbeat = -math.inf
         self._pending: list[PendingCommand] = []
         self._carry: list[Telemetry] = []
+        self._silence_wanted = False            # request_telemetry_streams ran with cfg.silence_streams
+        self._silenced: set[int] = set()        # message ids we turned off (restore_streams turns them back on)
         self._dialect: Px4Dialect | ArduPilotDialect | None = None
         self.signing = False
         if cfg.signing_key_file:
@@ -759,6 +766,10 @@ class MavlinkLink:
         self.signing = True
 
     def close(self) -> None:
+        try:
+            self.restore_streams()
+        except Exception:  # a dead link cannot be told anything; the autopilot's reboot restores them
+            pass
         try:
             self._conn.close()
         except Exception:  # closing a dead serial port may raise; nothing to do about it
@@ -820,6 +831,7 @@ class MavlinkLink:
             if changed:
                 out.append(self._parser.snapshot())
         self._resolve_commands(self._clock.now())
+        self._silence_attitude()
         return out
 
     def wait_heartbeat(self, timeout_s: float | None = None) -> AutopilotInfo:
@@ -917,12 +929,37 @@ class MavlinkLink:
                                  f"MAV_CMD_REQUEST_MESSAGE({message_id})")
 
     def request_telemetry_streams(self, kinematic_hz: float = 50.0) -> list[PendingCommand]:
-        """Ask for what Telemetry needs at useful rates (non-blocking; PX4 and ArduPilot ACK these)."""
-        return [self.request_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, kinematic_hz),
-                self.request_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, kinematic_hz),
-                self.request_message_interval(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
-                self.request_message_interval(mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2.0),
-                self.request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)]
+        """Ask for what Telemetry needs at useful rates (non-blocking; PX4 and ArduPilot ACK these), and with
+        cfg.silence_streams turn off what it does not read (ATTITUDE later: see _silence_attitude)."""
+        pending = [self.request_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, kinematic_hz),
+                   self.request_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, kinematic_hz),
+                   self.request_message_interval(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
+                   self.request_message_interval(mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2.0),
+                   self.request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)]
+        if self.cfg.silence_streams:
+            self._silence_wanted = True
+            pending += [self._silence(msg_id) for msg_id in UNREAD_STREAMS]
+        return pending
+
+    def _silence(self, msg_id: int) -> PendingCommand:
+        self._silenced.add(msg_id)
+        return self.request_message_interval(msg_id, 0.0)
+
+    def _silence_attitude(self) -> None:
+        """ATTITUDE (~90 Hz on PX4's companion link, one message a tick) once ATTITUDE_QUATERNION, which carries the
+        same attitude exactly and the same rates, is seen: an autopilot that never sends the quaternion keeps it."""
+        if (self._silence_wanted and self._parser._have_quaternion
+                and mavlink.MAVLINK_MSG_ID_ATTITUDE not in self._silenced):
+            self._silence(mavlink.MAVLINK_MSG_ID_ATTITUDE)
+
+    def restore_streams(self) -> None:
+        """Give the streams request_telemetry_streams turned off their default rates back (SET_MESSAGE_INTERVAL 0,
+        sent once, unacknowledged: the link is closing); close() calls it."""
+        for msg_id in sorted(self._silenced):
+            self._send(lambda m=msg_id: self._conn.mav.command_long_send(
+                self.cfg.target_system, self.cfg.target_component, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                float(m), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        self._silenced.clear()
 
     # -- setpoints ---------------------------------------------------------------------------------
 

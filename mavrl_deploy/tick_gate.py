@@ -10,9 +10,9 @@ p99 5.4 ms; with the same records written in the loop's own thread, 8.1 and 1.7 
 So the loop closes the gate while it ticks and opens it between ticks, saying when it will close it next
 (most of each period is slack). The log writer waits for an open gate before each record; the depth
 worker, whose frame takes a few milliseconds, also waits before each stage of a frame (re-level,
-preprocess, encode) for enough slack left before the next tick (else for the next opening). A waiter gives up after max_wait_s and works anyway: a loop that overruns back
-to back slows logging and depth preparation, it never stops them. A gate nobody closes (the writer outside
-a flight loop, tests) never waits.
+preprocess, encode) for enough slack left before the next tick (else for the next opening). A waiter
+gives up after max_wait_s and works anyway: a loop that overruns back to back slows logging and depth
+preparation, it never stops them. A gate nobody closes (the writer outside a flight loop, tests) never waits.
 """
 
 from __future__ import annotations

@@ -83,7 +83,7 @@ def _area_reference(depth_mm, intrinsics, spec, depth_scale_m=0.001):
     reads of it at the network pixels' fractional edges, the band's scale and fill offset, rounded."""
     from mavrl_deploy.depth import _lut, _plan
 
-    plan, n = _plan(intrinsics, spec), spec.size_px
+    plan = _plan(intrinsics, spec)
     v = np.take(_lut(depth_scale_m, spec), depth_mm, mode="clip")
     integral = cv2.integral(v, sdepth=cv2.CV_64F)
     r0 = integral[plan.iy]

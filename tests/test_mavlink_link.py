@@ -556,6 +556,50 @@ def test_px4_arming_protocol_against_the_sim_autopilot():
         link.close()
 
 
+@pytest.mark.integration
+def test_unread_streams_are_silenced_on_our_link_and_restored_when_it_closes():
+    """silence_streams: HIGHRES_IMU, ALTITUDE, ATTITUDE_TARGET stop, ATTITUDE once the quaternion came, what a
+    ground station sharing the link shows (GLOBAL_POSITION_INT, VFR_HUD) keeps coming; close() restores them."""
+    autopilot = pytest.importorskip("sim_bridge.autopilot")
+    from mavrl_deploy.config import load_sim_config
+
+    cfg = load_sim_config()
+    listen, ours = _free_udp_port(), _free_udp_port()
+    with pytest.warns(UserWarning) if cfg.airframe.thrust_curve_quadratic == 0.0 else _nullcontext():
+        sim = autopilot.SimAutopilot(cfg, listen=("127.0.0.1", listen), send_to=("127.0.0.1", ours))
+    sim.start()
+    link_cfg = replace(cfg.mavlink, url=f"udpin:127.0.0.1:{ours}", command_timeout_s=0.3)
+    link = MavlinkLink(link_cfg, MonotonicClock())
+    silenced = ("HIGHRES_IMU", "ALTITUDE", "ATTITUDE_TARGET", "ATTITUDE")
+    kept = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "VFR_HUD")
+
+    def last_seen(conn) -> dict:
+        return {name: getattr(conn.messages.get(name), "_timestamp", None) for name in silenced + kept}
+
+    link2 = None
+    try:
+        link.wait_heartbeat(5.0)
+        for pending in link.request_telemetry_streams():
+            link.wait(pending)
+        _poll_for(link, 0.5)                # the quaternion arrived: ATTITUDE is asked to stop too
+        _poll_for(link, 0.3)                # its ACK, and the last ones sent before it
+        before = last_seen(link._conn)
+        _poll_for(link, 0.5)
+        after = last_seen(link._conn)
+        assert all(after[n] == before[n] for n in silenced), (before, after)
+        assert all(after[n] is not None and after[n] > before[n] for n in kept), (before, after)
+        link.close()                        # SET_MESSAGE_INTERVAL 0: the default rates again
+        link2 = MavlinkLink(replace(link_cfg, silence_streams=False), MonotonicClock())
+        link2.wait_heartbeat(5.0)
+        _poll_for(link2, 0.5)
+        assert all(link2._conn.messages.get(n) is not None for n in silenced + kept), sorted(link2._conn.messages)
+    finally:
+        sim.close()
+        link.close()
+        if link2 is not None:
+            link2.close()
+
+
 class _nullcontext:
     def __enter__(self):
         return self
