@@ -90,6 +90,7 @@ from mavrl_deploy.safety import (
     depth_frame_problem,
 )
 from mavrl_deploy.sensors.worker import AttitudeHistory, DepthWorker
+from mavrl_deploy.thread_priority import prioritize_this_thread, restore_this_thread_slice, this_thread_slice_ns
 from mavrl_deploy.tick_gate import TickGate
 
 log = logging.getLogger(__name__)
@@ -410,10 +411,13 @@ class FlightLoop:
             # brakes, to see it healthy again).
             cam = self.cfg.camera
             frac = self.cfg.safety.depth_min_valid_fraction if self.phase in (Phase.AVOID, Phase.BRAKE) else 0.0
-            # Nose up in open space the ground leaves the range and "no data" is the truth, not a fault.
-            if frac > 0.0 and tm is not None and not ground_in_range(tm.pos_enu_m, tm.q_enu_flu, cam):
-                frac = 0.0
             problem = depth_frame_problem(frame, cam.depth_min_m, cam.depth_max_m, frac)
+            # Nose up in open space the ground leaves the range and "no data" is the truth, not a fault (the
+            # geometry is asked only about a frame short of valid pixels: most frames are not).
+            if problem is not None and frac > 0.0 and tm is not None \
+                    and depth_frame_problem(frame, cam.depth_min_m, cam.depth_max_m, 0.0) is None \
+                    and not ground_in_range(tm.pos_enu_m, tm.q_enu_flu, cam):
+                problem = None
             if problem is not None and self._depth_problem is None:     # once per bad spell, not per frame
                 log.warning("flight: depth unusable: %s", problem)
             self._depth_problem = problem
@@ -805,6 +809,9 @@ class FlightLoop:
         deadline = t_start
         switch = sys.getswitchinterval()
         sys.setswitchinterval(min(switch, GIL_SWITCH_S))
+        slice_ns = this_thread_slice_ns()
+        if self._real_time:             # wake on time behind the depth worker, the log writer, a dry run's sim
+            log.info("flight: loop thread scheduling: %s", prioritize_this_thread())
         gc_was_enabled = gc.isenabled()
         gc.freeze()          # what start-up built (models, MPC, imports) is never garbage: keep collections off it
         gc.disable()         # and collect in the slack between ticks instead of inside one (_collect_garbage)
@@ -846,6 +853,8 @@ class FlightLoop:
                 self.clock.sleep_until(deadline)
         finally:
             sys.setswitchinterval(switch)
+            if slice_ns is not None:
+                restore_this_thread_slice(slice_ns)
             if gc_was_enabled:
                 gc.enable()
             gc.unfreeze()

@@ -57,6 +57,7 @@ from mavrl_deploy import __version__
 from mavrl_deploy.clock import Clock
 from mavrl_deploy.config import LoggingConfig
 from mavrl_deploy.records import CameraIntrinsics, DepthFrame
+from mavrl_deploy.thread_priority import background_this_thread
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 # Supervisor event codes of a normal mission (everything else is a failsafe or a fault: WARNING).
@@ -554,6 +555,7 @@ class FlightLogWriter:
             return False
 
     def _run(self) -> None:
+        background_this_thread()        # the flight loop's thread, not the log, gets the CPU when both want it
         while True:
             timeout = max(0.0, self._next_flush - time.monotonic())
             try:

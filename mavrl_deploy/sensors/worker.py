@@ -37,6 +37,7 @@ import numpy as np
 
 from mavrl_deploy.frames import quat_normalize
 from mavrl_deploy.records import DepthFrame
+from mavrl_deploy.thread_priority import background_this_thread
 
 log = logging.getLogger(__name__)
 
@@ -180,6 +181,7 @@ class DepthWorker:
     # -- internals ---------------------------------------------------------------------------------
 
     def _run(self) -> None:
+        background_this_thread()        # the flight loop's thread gets the CPU first when both want it
         while not self._stop.is_set():
             if not self._poll_once(threaded=True):
                 self._stop.wait(self.poll_s)
