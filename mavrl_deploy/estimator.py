@@ -47,6 +47,10 @@ class EstimatorNotReady(RuntimeError):
     """No position (or attitude) sample has reached the estimator yet."""
 
 
+_NO_STD = np.full(3, np.nan)
+_NO_STD.setflags(write=False)
+
+
 @dataclass(frozen=True)
 class StateEstimate:
     """The estimated state at `t_s` (flight clock), world ENU / body FLU."""
@@ -57,7 +61,7 @@ class StateEstimate:
     accel_enu_m_s2: np.ndarray      # (3,) zero in the cv model
     q_enu_flu: np.ndarray           # (4,) w, x, y, z
     rates_flu_rad_s: np.ndarray     # (3,)
-    pos_std_m: np.ndarray           # (3,) 1-sigma from the filter covariance
+    pos_std_m: np.ndarray           # (3,) 1-sigma from the filter covariance (NaN: not asked for)
     vel_std_m_s: np.ndarray         # (3,)
     pos_age_s: float                # t_s minus the newest position measurement used (< 0: looked back)
     att_age_s: float                # t_s minus the attitude sample used
@@ -295,10 +299,12 @@ class Estimator:
 
     # -- output ------------------------------------------------------------------------------------
 
-    def state_at(self, t_s: float) -> StateEstimate:
+    def state_at(self, t_s: float, covariance: bool = True) -> StateEstimate:
         """The state at t_s: from the posterior just before t_s carried forward by the model (or the
         newest one predicted ahead: latency compensation). Further than max_predict_s from any data
-        is clamped to max_predict_s and flagged. Raises EstimatorNotReady before the first samples."""
+        is clamped to max_predict_s and flagged. Raises EstimatorNotReady before the first samples.
+        covariance=False skips carrying the covariance (pos_std_m, vel_std_m_s are NaN): the flight loop's
+        every-tick call for the MPC uses only the state."""
         if not self.ready:
             raise EstimatorNotReady("the estimator has no telemetry yet (position and attitude); wait for "
                                     "LOCAL_POSITION_NED and ATTITUDE[_QUATERNION]")
@@ -312,12 +318,15 @@ class Estimator:
         dt = min(max(dt, -limit), limit)
         f = self._f(dt)
         x = f @ self._hist_x[i]
-        p = f @ self._hist_p[i] @ f.T + self._q(dt)
         n = self._n
         pos = x[0::n]
         vel = x[1::n]
         acc = x[2::n] if n == 3 else np.zeros(3)
-        var = np.diag(p)
+        if covariance:
+            var = np.maximum(np.diag(f @ self._hist_p[i] @ f.T + self._q(dt)), 0.0)
+            pos_std, vel_std = np.sqrt(var[0::n]), np.sqrt(var[1::n])
+        else:
+            pos_std = vel_std = _NO_STD
 
         t_att = t_s - self._att_offset
         times = [a[0] for a in self._att]
@@ -329,7 +338,7 @@ class Estimator:
         return StateEstimate(
             t_s=t_s, pos_enu_m=pos, vel_enu_m_s=vel, accel_enu_m_s2=acc,
             q_enu_flu=integrate_attitude(q, w, dta), rates_flu_rad_s=w.copy(),
-            pos_std_m=np.sqrt(np.maximum(var[0::n], 0.0)), vel_std_m_s=np.sqrt(np.maximum(var[1::n], 0.0)),
+            pos_std_m=pos_std, vel_std_m_s=vel_std,
             pos_age_s=t_axis - self._hist_t[-1], att_age_s=t_att - self._att[-1][0], clamped=clamped)
 
     @property

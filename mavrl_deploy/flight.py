@@ -63,6 +63,7 @@ import collections
 import gc
 import logging
 import math
+import select
 import sys
 import time
 from dataclasses import dataclass, field
@@ -130,6 +131,10 @@ _TEMPORARILY_REJECTED = 1
 # GIL switch interval while the loop runs (CPython's default is 5 ms): a background thread (depth worker, log
 # writer) running Python code then yields the GIL to the loop's thread within this long, not within 5 ms.
 GIL_SWITCH_S = 0.0005
+# Between ticks (_idle_until): telemetry is taken in until this long before the next tick, this many messages
+# at a time (a burst of PX4's is ~5; a flood is cut into slices with the clock checked between).
+IDLE_MARGIN_S = 0.0005
+IDLE_POLL_MESSAGES = 16
 # Per-tick samples kept for the percentiles (a bounded memory over long flights and soak runs).
 MAX_SAMPLES = 200_000
 
@@ -210,6 +215,8 @@ class LoopStats:
     mpc_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MAX_SAMPLES))
     # the tick's own CPU time (thread_time): wall minus this is time the OS gave to other threads and processes
     avoid_tick_cpu_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MAX_SAMPLES))
+    # telemetry taken in between ticks (FlightLoop._idle_until), per burst
+    ingest_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MAX_SAMPLES))
     policy_steps: int = 0
     policy_failures: int = 0
     mpc_fallbacks: int = 0
@@ -235,6 +242,8 @@ class LoopStats:
                 "avoid_tick_cpu_ms_p99": p(self.avoid_tick_cpu_ms, 99),
                 "policy_ms_p50": p(self.policy_ms, 50), "policy_ms_p99": p(self.policy_ms, 99),
                 "mpc_ms_p50": p(self.mpc_ms, 50), "mpc_ms_p99": p(self.mpc_ms, 99),
+                "ingests": len(self.ingest_ms), "ingest_ms_p50": p(self.ingest_ms, 50),
+                "ingest_ms_p99": p(self.ingest_ms, 99),
                 "policy_steps": self.policy_steps, "policy_failures": self.policy_failures,
                 "mpc_fallbacks": self.mpc_fallbacks, "rate_setpoints": self.rate_setpoints,
                 "position_setpoints": self.position_setpoints, "depth_frames": self.depth_frames,
@@ -285,6 +294,8 @@ class FlightLoop:
         self.stats = LoopStats()
         self._depth_spec = policy.depth_spec
         self._real_time = isinstance(clock, MonotonicClock)
+        # between ticks the loop waits on the link's descriptor (_idle_until); a virtual clock just jumps
+        self._link_fd = link.fileno() if self._real_time and hasattr(link, "fileno") else None
         threaded = self._real_time if depth_thread is None else bool(depth_thread)
         # gravity_align: the worker re-levels each frame with the attitude at its exposure, from the telemetry
         self._attitudes = AttitudeHistory() if cfg.policy.gravity_align else None
@@ -379,18 +390,7 @@ class FlightLoop:
         t0 = time.perf_counter()
         c0 = time.thread_time()
         now = self.clock.now()
-        for tm in self.link.poll():
-            self.estimator.update(tm)
-            self.log.log_telemetry(tm)
-            if self._attitudes is not None:
-                self._attitudes.add(tm.att_t_s, tm.q_enu_flu)
-            if tm.pos_valid and tm.pos_t_s != self._last_pos_t:
-                self._last_pos_t = tm.pos_t_s
-                if tm.pos_t_s - self._last_traj_t >= TRAJECTORY_PERIOD_S:
-                    self._last_traj_t = tm.pos_t_s
-                    self._traj_t.append(tm.pos_t_s)
-                    self._traj_p.append(np.array(tm.pos_enu_m, dtype=float))
-                    self._traj_v.append(np.array(tm.vel_enu_m_s, dtype=float))
+        self._ingest(self.link.poll())
         # An EKF reset moved the autopilot's local frame: the goal and the held points move with it (safety.py).
         frame_shift = self.estimator.pop_reset_jump()
         if frame_shift is not None:
@@ -457,6 +457,48 @@ class FlightLoop:
             self.log.log_link_stats(now, self.link.stats.as_dict())
         self._notify(now)
         return out
+
+    def _ingest(self, snapshots) -> None:
+        """Telemetry snapshots into the estimator, the log, the attitude history and the trajectory."""
+        for tm in snapshots:
+            self.estimator.update(tm)
+            self.log.log_telemetry(tm)
+            if self._attitudes is not None:
+                self._attitudes.add(tm.att_t_s, tm.q_enu_flu)
+            if tm.pos_valid and tm.pos_t_s != self._last_pos_t:
+                self._last_pos_t = tm.pos_t_s
+                if tm.pos_t_s - self._last_traj_t >= TRAJECTORY_PERIOD_S:
+                    self._last_traj_t = tm.pos_t_s
+                    self._traj_t.append(tm.pos_t_s)
+                    self._traj_p.append(np.array(tm.pos_enu_m, dtype=float))
+                    self._traj_v.append(np.array(tm.vel_enu_m_s, dtype=float))
+
+    def _idle_until(self, deadline: float) -> None:
+        """Sleep to the next tick, taking telemetry in as it arrives (real time, a link with a descriptor).
+
+        The autopilot's messages come in bursts between ticks; decoding one and updating the estimator costs
+        ~0.3-0.7 ms, which a tick that polls for them pays before it can compute its command. Here they are
+        decoded while the loop would sleep, so the tick starts from a current estimate and its own poll (kept:
+        it takes what arrived in the last IDLE_MARGIN_S) is nearly empty. Never past the deadline: a burst is
+        taken IDLE_POLL_MESSAGES at a time with the time checked between."""
+        fd = self._link_fd
+        if fd is None:
+            self.clock.sleep_until(deadline)
+            return
+        while True:
+            left = deadline - self.clock.now() - IDLE_MARGIN_S
+            if left <= 0.0:
+                break
+            try:
+                ready, _, _ = select.select([fd], [], [], left)
+            except (OSError, ValueError):   # the link closed under us: sleep, the tick's poll reports it
+                break
+            if not ready:
+                break
+            t0 = time.perf_counter()
+            self._ingest(self.link.poll(max_messages=IDLE_POLL_MESSAGES))
+            self.stats.ingest_ms.append((time.perf_counter() - t0) * 1e3)
+        self.clock.sleep_until(deadline)
 
     def _depth_stamp(self) -> float | None:
         """Exposure time of the newest depth the policy can fly on (preprocessed by the worker): a camera that
@@ -741,7 +783,7 @@ class FlightLoop:
         if now >= self._next_policy_t:
             self._policy_step(now)
         try:
-            est = self.estimator.state_at(now)
+            est = self.estimator.state_at(now, covariance=False)
         except EstimatorNotReady:
             est = None
         if est is None or tm is None or tm.age_s(now) > TELEMETRY_LATE_S:
@@ -850,7 +892,7 @@ class FlightLoop:
                     if change is not None:
                         self._on_starvation(change, now)
                 _collect_garbage()
-                self.clock.sleep_until(deadline)
+                self._idle_until(deadline)
         finally:
             sys.setswitchinterval(switch)
             if slice_ns is not None:

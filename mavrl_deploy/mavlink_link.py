@@ -808,14 +808,24 @@ class MavlinkLink:
 
     # -- receive -----------------------------------------------------------------------------------
 
-    def poll(self) -> list[Telemetry]:
-        """Heartbeat if due, drain the socket, resend/resolve commands; never blocks, never raises."""
+    def fileno(self) -> int | None:
+        """The descriptor the autopilot's bytes arrive on (UDP socket, serial port, TCP), to wait on; None for a
+        transport without one (a tlog file)."""
+        port = getattr(self._conn, "port", None)
+        try:
+            return int(port.fileno()) if port is not None and hasattr(port, "fileno") else None
+        except (OSError, ValueError, AttributeError):
+            return None
+
+    def poll(self, max_messages: int = MAX_MESSAGES_PER_POLL) -> list[Telemetry]:
+        """Heartbeat if due, drain the socket (up to max_messages), resend/resolve commands; never blocks, never
+        raises."""
         now = self._clock.now()
         if now >= self._next_heartbeat:
             self._send_heartbeat()
             self._next_heartbeat = now + 1.0 / self.cfg.heartbeat_hz
         out, self._carry = self._carry, []      # snapshots a blocking wait() polled on the caller's behalf
-        for _ in range(MAX_MESSAGES_PER_POLL):
+        for _ in range(min(max_messages, MAX_MESSAGES_PER_POLL)):
             try:
                 msg = self._recv_datagram_bounded() if self._udp else self._conn.recv_msg()
             except Exception:  # transport errors (serial unplugged, socket closed): count, retry next poll

@@ -57,6 +57,11 @@ def test_constant_velocity_is_tracked_and_predicted_exactly(model):
     assert s.pos_age_s == pytest.approx(0.1) and not s.clamped
     past = est.state_at(1.234)                        # an image exposed in the past, between samples
     np.testing.assert_allclose(past.pos_enu_m, p0 + v * 1.234, atol=1e-6)
+    lean = est.state_at(t_last + 0.1, covariance=False)      # the MPC's every-tick call: the state alone
+    for name in ("pos_enu_m", "vel_enu_m_s", "accel_enu_m_s2", "q_enu_flu", "rates_flu_rad_s"):
+        np.testing.assert_array_equal(getattr(lean, name), getattr(s, name))
+    assert np.all(np.isnan(lean.pos_std_m)) and np.all(np.isnan(lean.vel_std_m_s))
+    assert np.all(s.pos_std_m > 0.0) and np.all(np.isfinite(s.vel_std_m_s))
 
 
 def test_constant_acceleration_prediction_beats_cv():

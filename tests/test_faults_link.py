@@ -4,9 +4,11 @@ A seeded `UdpRelay` (tests/test_faults_harness.py) drops datagrams in both direc
 SimAutopilot while the lockstep mission flies east on an obstacle-free map with the goal-seeking model:
 - 10 % loss for the whole flight, arming included: it flies on and arrives (commands are retried, telemetry at
   30-50 Hz has margin over the 0.15 s late / 0.5 s stale limits);
-- 50 % loss for 4 s of the avoid phase: late telemetry brakes on the autopilot's position controller (or a long
-  enough gap hands over); it never crashes, and once the loss ends the policy flies again and it lands.
-A cut link: tests/test_faults_cut.py.
+- 50 % loss for 4 s of the avoid phase: it never crashes; the MPC flies through the loss, braking on the
+  autopilot's position controller whenever a gap makes the telemetry late (how often depends on which datagrams
+  the seed drops: with the streams mavrl does not read silenced, fewer datagrams, and this seed leaves no gap
+  over 0.15 s), or a long enough gap hands over; once the loss ends the policy flies again and it lands.
+A cut link, which brakes on late telemetry for certain: tests/test_faults_cut.py.
 """
 
 from __future__ import annotations
@@ -78,8 +80,13 @@ def test_fifty_percent_loss_brakes_and_recovers_never_crashes(flight_models, emp
     during = [p for p in sps if window["t0"] <= p["t_s"] < t_end]
     after = [p for p in sps if t_end <= p["t_s"] < t_end + 1.0]
     # Late telemetry under 50 % loss: the avoid phase flew position-control brakes among its MPC setpoints ...
-    assert any(p["kind"] == "position" for p in during) and any(p["kind"] in MPC_SETPOINT_KINDS for p in during)
-    report("link_loss_50pct_first_brake", min(p["t_s"] for p in during if p["kind"] == "position") - window["t0"])
+    # The avoid phase flew MPC setpoints through the loss (and position-control brakes wherever the telemetry
+    # went late, reported when there were any) ...
+    assert any(p["kind"] in MPC_SETPOINT_KINDS for p in during)
+    brakes = [p["t_s"] for p in during if p["kind"] == "position"]
+    report("link_loss_50pct_position_brakes", len(brakes))
+    if brakes:
+        assert any(p["kind"] in MPC_SETPOINT_KINDS and p["t_s"] > brakes[0] for p in sps), "it flew again after"
     # ... and once the loss ended the policy flew again (MPC setpoints) within a second, or it had handed over.
     if f.result.phase == Phase.RELEASED:
         assert codes[-1] == "telemetry_stale", codes
