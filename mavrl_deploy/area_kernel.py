@@ -5,8 +5,10 @@ that is a table lookup, cv2.integral and a dozen whole-array operations, each a 
 and most of them holding the GIL: the flight loop's thread then waits for it (session 6: 2-4 ms stalls in
 the ticks that overlapped a frame). This kernel does the same arithmetic in the same order, so its output
 is bit-identical to the numpy path it replaced (tests/test_depth.py holds that path as the reference), and
-`nogil=True` lets the loop run while it works. Compiled once per machine (cache=True) on first use
-(depth.warm_up does that at start-up, not on a flight's first frame).
+`nogil=True` lets the loop run while it works. Compiled once per machine (numba's on-disk cache) on first use
+(depth.warm_up does that at start-up, not on a flight's first frame). The cache goes beside this file, else
+under NUMBA_CACHE_DIR or the user's cache directory; where none is writable (a read-only install run by a
+hardened systemd unit that sets none: systemd/mavrl-flight.service sets one) it is compiled at each start.
 """
 
 from __future__ import annotations
@@ -15,8 +17,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(nogil=True, cache=True)
-def area_resample(d_mm, lut, iy, fy, ix, fx, scale, offset, integral, corners, out):  # pragma: no cover (compiled)
+def _area_resample(d_mm, lut, iy, fy, ix, fx, scale, offset, integral, corners, out):  # pragma: no cover (compiled)
     """out[a, b] = clip(rint(box_sum(lut[d_mm]) over network pixel (a, b) * scale[a, b] + offset[a, b]), 0, 255).
 
     d_mm (H, W) uint16; lut (65536,) float32; iy, fy: the n + 1 row edges (integer part, fraction (n + 1, 1));
@@ -51,3 +52,13 @@ def area_resample(d_mm, lut, iy, fy, ix, fx, scale, offset, integral, corners, o
             v = np.rint(box * scale[a, b] + offset[a, b])
             out[a, b] = np.uint8(min(max(v, 0.0), 255.0))
 
+
+def compile_kernel(fn):
+    """numba.njit(nogil) with the on-disk cache where there is somewhere to keep it, without it elsewhere."""
+    try:
+        return numba.njit(nogil=True, cache=True)(fn)
+    except RuntimeError:        # numba: "cannot cache function ...: no locator available"
+        return numba.njit(nogil=True)(fn)
+
+
+area_resample = compile_kernel(_area_resample)

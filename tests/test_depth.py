@@ -408,3 +408,30 @@ def test_ground_in_range_follows_the_camera_geometry():
     assert not ground_in_range(np.array([0.0, 0.0, 30.0]), quat_from_euler_zyx(0.0, np.radians(45.0), 0.0), cam)
     # At or below the EKF origin's height the check cannot tell: it assumes the ground is in view.
     assert ground_in_range(np.array([0.0, 0.0, -0.1]), quat_from_euler_zyx(0.0, np.radians(-60.0), 0.0), cam)
+
+
+def test_the_area_kernel_compiles_without_a_writable_cache(monkeypatch):
+    """A read-only install under a unit with no cache directory: numba refuses cache=True; the kernel still runs."""
+    import numba
+
+    from mavrl_deploy import area_kernel
+
+    real_njit = numba.njit
+
+    def njit(**kw):
+        if kw.get("cache"):
+            raise RuntimeError("cannot cache function '_area_resample': no locator available for file 'x.py'")
+        return real_njit(**kw)
+
+    monkeypatch.setattr(numba, "njit", njit)
+    kernel = area_kernel.compile_kernel(area_kernel._area_resample)
+    assert type(kernel._cache).__name__ == "NullCache"              # numba keeps nothing on disk for it
+    from mavrl_deploy.depth import _lut, _plan
+
+    k, spec = D435I_640X480, DEFAULT_SPEC
+    d = np.random.default_rng(4).integers(0, 12000, (k.height_px, k.width_px)).astype(np.uint16)
+    plan, n = _plan(k, spec), spec.size_px
+    out = np.empty((n, n), np.uint8)
+    kernel(d, _lut(0.001, spec), plan.iy, plan.fy, plan.ix, plan.fx, plan.scale, plan.offset,
+           np.empty((k.height_px + 1, k.width_px + 1)), np.empty((n + 1, n + 1)), out)
+    np.testing.assert_array_equal(out, preprocess_depth(d, k, spec=spec))

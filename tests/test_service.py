@@ -26,6 +26,7 @@ def _verify(unit: Path) -> subprocess.CompletedProcess:
 def test_shipped_unit_has_the_required_settings():
     text = template_path().read_text()
     for line in ("Type=notify", "WatchdogSec=", "Restart=on-failure", "User=mavrl", "StateDirectory=mavrl",
+                 "CacheDirectory=mavrl", "NUMBA_CACHE_DIR=/var/cache/mavrl/numba",
                  "LogsDirectory=mavrl", "NoNewPrivileges=yes", "ProtectSystem=strict", "ProtectHome=yes", "PrivateTmp=yes",
                  "DeviceAllow=char-usb_device", "DeviceAllow=/dev/ttyTHS1", "--config /etc/mavrl/drone.toml"):
         assert line in text, line
