@@ -135,10 +135,11 @@ class MavlinkConfig:
                                                         "the autopilot's attitude P gains roll, pitch, yaw (PX4 "
                                                         "MC_ROLL_P, MC_PITCH_P, MC_YAW_P; ArduPilot ATC_ANG_*_P)",
                                                         length=3)
-    silence_streams: bool = spec(True, doc="turn off, on this link only, the autopilot streams mavrl does not read "
+    silence_streams: bool = spec(False, doc="turn off, on this link only, the autopilot streams mavrl does not read "
                                  "(ATTITUDE once ATTITUDE_QUATERNION arrives, HIGHRES_IMU, ALTITUDE, ATTITUDE_TARGET): "
-                                 "fewer messages to parse each tick; their default rates come back when mavrl exits. "
-                                 "Turn off when another program reads this same link (a MAVLink router's shared endpoint)")
+                                 "46% fewer messages to decode; their default rates come back when mavrl exits. Leave "
+                                 "it off when another program reads this same link (a MAVLink router's shared "
+                                 "endpoint). Off by default: in mavrl sim it also coarsens the telemetry grid (README)")
     ardupilot_mode: str = spec("GUIDED", doc="ArduPilot companion mode", choices=("GUIDED", "GUIDED_NOGPS"))
     ardupilot_thrust: str = spec("climb_rate", doc="how ArduPilot reads SET_ATTITUDE_TARGET.thrust: climb_rate "
                                  "(0.5 = hold, the default) or thrust (GUID_OPTIONS bit 3 set)",

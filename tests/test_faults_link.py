@@ -6,8 +6,8 @@ SimAutopilot while the lockstep mission flies east on an obstacle-free map with 
   30-50 Hz has margin over the 0.15 s late / 0.5 s stale limits);
 - 50 % loss for 4 s of the avoid phase: it never crashes; the MPC flies through the loss, braking on the
   autopilot's position controller whenever a gap makes the telemetry late (how often depends on which datagrams
-  the seed drops: with the streams mavrl does not read silenced, fewer datagrams, and this seed leaves no gap
-  over 0.15 s), or a long enough gap hands over; once the loss ends the policy flies again and it lands.
+  the seed drops: with `silence_streams` on, fewer datagrams, this seed left no gap over 0.15 s), or a long
+  enough gap hands over; once the loss ends the policy flies again and it lands.
 A cut link, which brakes on late telemetry for certain: tests/test_faults_cut.py.
 """
 

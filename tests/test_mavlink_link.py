@@ -568,7 +568,7 @@ def test_unread_streams_are_silenced_on_our_link_and_restored_when_it_closes():
     with pytest.warns(UserWarning) if cfg.airframe.thrust_curve_quadratic == 0.0 else _nullcontext():
         sim = autopilot.SimAutopilot(cfg, listen=("127.0.0.1", listen), send_to=("127.0.0.1", ours))
     sim.start()
-    link_cfg = replace(cfg.mavlink, url=f"udpin:127.0.0.1:{ours}", command_timeout_s=0.3)
+    link_cfg = replace(cfg.mavlink, url=f"udpin:127.0.0.1:{ours}", command_timeout_s=0.3, silence_streams=True)
     link = MavlinkLink(link_cfg, MonotonicClock())
     silenced = ("HIGHRES_IMU", "ALTITUDE", "ATTITUDE_TARGET", "ATTITUDE")
     kept = ("ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "VFR_HUD")

@@ -35,8 +35,9 @@ def test_the_loop_thread_gets_the_short_slice_and_gives_it_back():
 
     main_before = tp.this_thread_slice_ns()
     before, note, during, after = _in_thread(body)
-    if "refused" in note:
-        pytest.skip(f"this kernel refuses a custom slice: {note}")
+    release = tuple(int(x) for x in platform.release().split("-")[0].split(".")[:2])
+    if release < (6, 12):
+        pytest.skip(f"Linux {platform.release()} keeps no custom slice for SCHED_OTHER (6.12+ does): {note}")
     assert during == 700_000 and "0.7 ms" in note
     assert after == before
     assert tp.this_thread_slice_ns() == main_before          # only the calling thread changed
