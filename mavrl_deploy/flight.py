@@ -135,6 +135,11 @@ GIL_SWITCH_S = 0.0005
 # at a time (a burst of PX4's is ~5; a flood is cut into slices with the clock checked between).
 IDLE_MARGIN_S = 0.0005
 IDLE_POLL_MESSAGES = 16
+# The policy's graphs are warmed this long before a tick that steps them (OnnxPolicy.prime): late enough that
+# the depth worker's next stage cannot evict them again, early enough to end before the tick.
+PRIME_LEAD_S = 0.0015
+# A tick that starts this little before the policy's next step time counts as the one that steps it.
+POLICY_DUE_SLACK_S = 0.001
 # Per-tick samples kept for the percentiles (a bounded memory over long flights and soak runs).
 MAX_SAMPLES = 200_000
 
@@ -217,6 +222,7 @@ class LoopStats:
     avoid_tick_cpu_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MAX_SAMPLES))
     # telemetry taken in between ticks (FlightLoop._idle_until), per burst
     ingest_ms: collections.deque = field(default_factory=lambda: collections.deque(maxlen=MAX_SAMPLES))
+    primes: int = 0               # policy cache warm-ups before a policy tick (FlightLoop._idle_until)
     policy_steps: int = 0
     policy_failures: int = 0
     mpc_fallbacks: int = 0
@@ -243,7 +249,7 @@ class LoopStats:
                 "policy_ms_p50": p(self.policy_ms, 50), "policy_ms_p99": p(self.policy_ms, 99),
                 "mpc_ms_p50": p(self.mpc_ms, 50), "mpc_ms_p99": p(self.mpc_ms, 99),
                 "ingests": len(self.ingest_ms), "ingest_ms_p50": p(self.ingest_ms, 50),
-                "ingest_ms_p99": p(self.ingest_ms, 99),
+                "ingest_ms_p99": p(self.ingest_ms, 99), "primes": self.primes,
                 "policy_steps": self.policy_steps, "policy_failures": self.policy_failures,
                 "mpc_fallbacks": self.mpc_fallbacks, "rate_setpoints": self.rate_setpoints,
                 "position_setpoints": self.position_setpoints, "depth_frames": self.depth_frames,
@@ -481,24 +487,42 @@ class FlightLoop:
         decoded while the loop would sleep, so the tick starts from a current estimate and its own poll (kept:
         it takes what arrived in the last IDLE_MARGIN_S) is nearly empty. Never past the deadline: a burst is
         taken IDLE_POLL_MESSAGES at a time with the time checked between."""
-        fd = self._link_fd
-        if fd is None:
+        if not self._real_time:
             self.clock.sleep_until(deadline)
             return
+        fd = self._link_fd
+        # Before a tick that steps the policy: its graphs run once, PRIME_LEAD_S ahead, to warm the caches.
+        prime_at = deadline - PRIME_LEAD_S if self._policy_due(deadline) else math.inf
         while True:
-            left = deadline - self.clock.now() - IDLE_MARGIN_S
+            now = self.clock.now()
+            if now >= prime_at:
+                prime_at = math.inf
+                try:
+                    self.stats.primes += int(self.policy.prime())
+                except Exception as exc:  # a cache warm-up must never cost a tick: the step itself reports errors
+                    log.debug("flight: policy prime failed: %s", exc)
+                continue
+            left = min(deadline - IDLE_MARGIN_S, prime_at) - now
             if left <= 0.0:
                 break
+            if fd is None:
+                self.clock.sleep_until(now + left)
+                continue
             try:
                 ready, _, _ = select.select([fd], [], [], left)
             except (OSError, ValueError):   # the link closed under us: sleep, the tick's poll reports it
-                break
-            if not ready:
-                break
-            t0 = time.perf_counter()
-            self._ingest(self.link.poll(max_messages=IDLE_POLL_MESSAGES))
-            self.stats.ingest_ms.append((time.perf_counter() - t0) * 1e3)
+                fd = None
+                continue
+            if ready:
+                t0 = time.perf_counter()
+                self._ingest(self.link.poll(max_messages=IDLE_POLL_MESSAGES))
+                self.stats.ingest_ms.append((time.perf_counter() - t0) * 1e3)
         self.clock.sleep_until(deadline)
+
+    def _policy_due(self, tick_s: float) -> bool:
+        """The tick at tick_s will step the policy (the avoid phase flies it, at its period)."""
+        return (self._phase == Phase.AVOID and not self.starvation.starved
+                and tick_s + POLICY_DUE_SLACK_S >= self._next_policy_t and hasattr(self.policy, "prime"))
 
     def _depth_stamp(self) -> float | None:
         """Exposure time of the newest depth the policy can fly on (preprocessed by the worker): a camera that

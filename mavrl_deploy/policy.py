@@ -300,6 +300,21 @@ class OnnxPolicy:
                                    f"got {z.shape}")
         return self._memory_and_policy(z.reshape(1, self._latent_dim), self._state(x_t), ())
 
+    def prime(self) -> bool:
+        """Run the memory and policy graphs once on the current memory and a zero input, discarding what they
+        return: their weights are then in the CPU's caches for the step that follows (on cold caches the two
+        took 0.5-0.7 ms instead of ~0.15). The memory is not advanced. False for a fused-only folder."""
+        if "memory" not in self._s or "policy" not in self._s:
+            return False
+        z = np.zeros((1, self._latent_dim), np.float32)
+        x = np.zeros((1, self._x_dim), np.float32)
+        feeds = {"z_vae": z, "h_in": self._h, "c_in": self._c}
+        if self._memory_takes_x:
+            feeds["x_t"] = x
+        z_t, _, _ = self._s["memory"].run(None, feeds)
+        self._s["policy"].run(None, {"z_t": z_t, "x_t": x})
+        return True
+
     def step(self, depth_u8: np.ndarray, x_t: np.ndarray) -> PolicyStep:
         """One tick: depth (256,256) uint8 + x_t (7,) -> action and latents; advances the memory."""
         image, x = self._inputs(depth_u8, x_t)

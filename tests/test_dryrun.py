@@ -120,6 +120,8 @@ def test_two_process_mission_takeoff_goal_landing(flight_models, mission, tmp_pa
     # between ticks the loop took the telemetry in as it came (FlightLoop._idle_until): most bursts, not the ticks
     stats = dict(kv.split("=", 1) for kv in ended[0].split("; ", 1)[1].split(", "))
     assert int(stats["ingests"]) > 0.3 * int(stats["ticks"]), stats
+    # and warmed the policy's graphs before (nearly) every policy tick
+    assert int(stats["primes"]) >= 0.8 * int(stats["policy_steps"]) > 0, stats
 
 
 

@@ -142,6 +142,20 @@ def test_encode_then_step_encoded_is_one_step(exported, fused):
         split.encode(np.zeros((128, 128), np.uint8))
 
 
+def test_prime_warms_the_graphs_without_touching_the_memory(exported):
+    """FlightLoop primes the memory and policy graphs before a policy tick: the steps that follow are the same."""
+    primed, plain = OnnxPolicy.load(exported[0], CPU_CFG), OnnxPolicy.load(exported[0], CPU_CFG)
+    depth, x = _sequence(steps=6, seed=5)
+    for t in range(len(depth)):
+        h_before = primed.state[0].copy()
+        assert primed.prime()
+        np.testing.assert_array_equal(primed.state[0], h_before)
+        z = plain.encode(depth[t])
+        a, b = primed.step_encoded(z, x[t]), plain.step_encoded(z, x[t])
+        np.testing.assert_array_equal(a.action_raw, b.action_raw)
+        np.testing.assert_array_equal(primed.state[1], plain.state[1])
+
+
 def test_memory_is_carried_and_reset_clears_it(exported):
     pol = OnnxPolicy.load(exported[0], CPU_CFG)
     depth, x = _sequence(steps=8)
