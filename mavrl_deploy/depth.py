@@ -252,7 +252,6 @@ def preprocess_depth_batch(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, d
         return out
     from mavrl_deploy.area_kernel import area_resample  # numba: imported (and compiled) on first use
 
-
     h, w = d.shape[1:]
     integral = _scratch("integral", (h + 1, w + 1), np.float64)
     corners = _scratch("corners", (n + 1, n + 1), np.float64)
