@@ -499,6 +499,15 @@ def test_signing_accepts_signed_rejects_unsigned_and_wrong_key(tmp_path, port):
 # --- against the simulated PX4 (sim_bridge/autopilot.py) ------------------------------------------------
 
 
+def _started_sim_autopilot(autopilot, cfg):
+    """A running SimAutopilot on a free port, sending to another free port (returned: the link binds it)."""
+    listen, ours = _free_udp_port(), _free_udp_port()
+    with pytest.warns(UserWarning) if cfg.airframe.thrust_curve_quadratic == 0.0 else _nullcontext():
+        sim = autopilot.SimAutopilot(cfg, listen=("127.0.0.1", listen), send_to=("127.0.0.1", ours))
+    sim.start()
+    return sim, ours
+
+
 @pytest.mark.integration
 def test_px4_arming_protocol_against_the_sim_autopilot():
     """PX4_BEHAVIOUR.md: OFFBOARD while disarmed is accepted with no setpoints, arming is then refused;
@@ -508,10 +517,7 @@ def test_px4_arming_protocol_against_the_sim_autopilot():
     from mavrl_deploy.estimator import Estimator
 
     cfg = load_sim_config()
-    listen, ours = _free_udp_port(), _free_udp_port()
-    with pytest.warns(UserWarning) if cfg.airframe.thrust_curve_quadratic == 0.0 else _nullcontext():
-        sim = autopilot.SimAutopilot(cfg, listen=("127.0.0.1", listen), send_to=("127.0.0.1", ours))
-    sim.start()
+    sim, ours = _started_sim_autopilot(autopilot, cfg)
     clock = MonotonicClock()
     link = MavlinkLink(replace(cfg.mavlink, url=f"udpin:127.0.0.1:{ours}", command_timeout_s=0.3), clock)
     est = Estimator(cfg.estimator)
@@ -564,10 +570,7 @@ def test_unread_streams_are_silenced_on_our_link_and_restored_when_it_closes():
     from mavrl_deploy.config import load_sim_config
 
     cfg = load_sim_config()
-    listen, ours = _free_udp_port(), _free_udp_port()
-    with pytest.warns(UserWarning) if cfg.airframe.thrust_curve_quadratic == 0.0 else _nullcontext():
-        sim = autopilot.SimAutopilot(cfg, listen=("127.0.0.1", listen), send_to=("127.0.0.1", ours))
-    sim.start()
+    sim, ours = _started_sim_autopilot(autopilot, cfg)
     link_cfg = replace(cfg.mavlink, url=f"udpin:127.0.0.1:{ours}", command_timeout_s=0.3, silence_streams=True)
     link = MavlinkLink(link_cfg, MonotonicClock())
     silenced = ("HIGHRES_IMU", "ALTITUDE", "ATTITUDE_TARGET", "ATTITUDE")
