@@ -273,12 +273,11 @@ class OnnxPolicy:
         return d.reshape(self._image_shape)
 
     def _state(self, x_t: np.ndarray) -> np.ndarray:
+        # Its finiteness is tested after the run, in _finish's one sum (see there).
         x = np.asarray(x_t, dtype=np.float32)
         if x.shape != (self._x_dim,):
             raise PolicyInputError(f"policy.step: x_t must have shape ({self._x_dim},) (observation.compute_x_t); "
                                    f"got {x.shape}")
-        if not np.isfinite(x).all():
-            raise PolicyInputError(f"policy.step: x_t is not finite: {x.tolist()}")
         return x.reshape(1, self._x_dim)
 
     def encode(self, depth_u8: np.ndarray) -> np.ndarray:
@@ -298,7 +297,9 @@ class OnnxPolicy:
         if z.shape != (self._latent_dim,):
             raise PolicyInputError(f"policy.step_encoded: z_vae must have shape ({self._latent_dim},) (encode); "
                                    f"got {z.shape}")
-        return self._memory_and_policy(z.reshape(1, self._latent_dim), self._state(x_t), ())
+        x = self._state(x_t)
+        return self._memory_and_policy(z.reshape(1, self._latent_dim), x, (),
+                                       (("policy.step_encoded", "z_vae", z), ("policy.step_encoded", "x_t", x)))
 
     def prime(self) -> bool:
         """Run the memory and policy graphs once on the current memory and a zero input, discarding what they
@@ -325,10 +326,10 @@ class OnnxPolicy:
                       ("step", "action", action))
         else:
             (z_vae,) = self._s["encoder"].run(None, {"depth_u8": image})
-            return self._memory_and_policy(z_vae, x, (("encoder", "z_vae", z_vae),))
-        return self._finish(action, action_raw, z_t, z_vae, h, c, checks)
+            return self._memory_and_policy(z_vae, x, (("encoder", "z_vae", z_vae),), (("policy.step", "x_t", x),))
+        return self._finish(action, action_raw, z_t, z_vae, h, c, checks, (("policy.step", "x_t", x),))
 
-    def _memory_and_policy(self, z_vae: np.ndarray, x: np.ndarray, checks: tuple) -> PolicyStep:
+    def _memory_and_policy(self, z_vae: np.ndarray, x: np.ndarray, checks: tuple, inputs: tuple) -> PolicyStep:
         feeds = {"z_vae": z_vae, "h_in": self._h, "c_in": self._c}
         if self._memory_takes_x:
             feeds["x_t"] = x
@@ -336,12 +337,22 @@ class OnnxPolicy:
         action, action_raw = self._s["policy"].run(None, {"z_t": z_t, "x_t": x})
         checks = (*checks, ("memory", "z_t", z_t), ("memory", "h_out", h), ("memory", "c_out", c),
                   ("policy", "action", action))
-        return self._finish(action, action_raw, z_t, z_vae, h, c, checks)
+        return self._finish(action, action_raw, z_t, z_vae, h, c, checks, inputs)
 
-    def _finish(self, action, action_raw, z_t, z_vae, h, c, checks) -> PolicyStep:
-        # NaN and Inf propagate through a sum: one cheap test per tick, the per-output test only when it trips
-        # (a finite overflow of the sum then passes).
-        if not math.isfinite(float(action.sum()) + float(z_t.sum()) + float(h.sum()) + float(c.sum())):
+    def _finish(self, action, action_raw, z_t, z_vae, h, c, checks, inputs) -> PolicyStep:
+        # NaN and Inf propagate through a sum: one cheap test per tick over the inputs and outputs, the
+        # per-array test only when it trips (a finite overflow of the sum then passes). The inputs are in it
+        # because a graph need not pass them on: ONNX Runtime's LSTM clamps its gate inputs, so a NaN code or
+        # an infinite x_t comes out of the memory as a finite state (and z_vae is summed for the same reason).
+        # One sum after the run rather than a test before it: each distinct numpy call costs ~20 us on the
+        # caches the graphs just flushed.
+        total = float(action.sum()) + float(z_vae.sum()) + float(z_t.sum()) + float(h.sum()) + float(c.sum())
+        for _, _, arr in inputs:
+            total += float(arr.sum())
+        if not math.isfinite(total):
+            for what, name, arr in inputs:
+                if not np.isfinite(arr).all():
+                    raise PolicyInputError(f"{what}: {name} is not finite: {arr.reshape(-1).tolist()}")
             for graph, name, arr in checks:
                 if not np.isfinite(arr).all():
                     raise NonFiniteOutputError(graph, name)

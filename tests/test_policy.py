@@ -1,5 +1,6 @@
 """policy.py and manifest.py: a real exported model through real ONNX Runtime sessions, parity with torch, and every refusal."""
 
+import copy
 import dataclasses
 import json
 import logging
@@ -16,7 +17,14 @@ import torch
 from mavrl_deploy.config import PACKAGE_ROOT, PolicyConfig
 from mavrl_deploy.learning.actor_critic import DeterministicActor
 from mavrl_deploy.learning.checkpoint import load_checkpoint, make_random_checkpoint
-from mavrl_deploy.learning.export import EncoderGraph, PolicyGraph, export_graph, export_model, torch_reference_step
+from mavrl_deploy.learning.export import (
+    EncoderGraph,
+    PolicyGraph,
+    StepGraph,
+    export_graph,
+    export_model,
+    torch_reference_step,
+)
 from mavrl_deploy.manifest import (
     MANIFEST_FILE,
     ManifestError,
@@ -202,6 +210,11 @@ def test_step_rejects_bad_inputs(exported):
     with pytest.raises(PolicyInputError, match="not finite"):
         pol.step(depth[0], bad)
     assert not np.any(pol.state[0]), "a refused input must not advance the memory"
+    z = pol.encode(depth[0])
+    z[7] = np.inf
+    with pytest.raises(PolicyInputError, match="z_vae is not finite"):
+        pol.step_encoded(z, x[0])
+    assert not np.any(pol.state[0]), "a refused code must not advance the memory"
 
 
 def test_non_finite_output_raises_typed_error_and_keeps_memory(model_copy):
@@ -219,6 +232,26 @@ def test_non_finite_output_raises_typed_error_and_keeps_memory(model_copy):
     with pytest.raises(NonFiniteOutputError) as err:
         pol.step(depth[0], x[0])
     assert err.value.graph == "policy" and err.value.output == "action"
+    assert not np.any(pol.state[0]) and not np.any(pol.state[1]), "memory must not advance on a non-finite tick"
+
+
+def test_non_finite_encoder_output_in_the_fused_step_is_caught(model_copy, exported):
+    # The LSTM kernel clamps its gate inputs, so a NaN code comes out of it as a finite memory and action:
+    # only the check on z_vae itself sees it.
+    vae, memory, actor, cfg = (copy.deepcopy(m) for m in exported[1])
+    with torch.no_grad():
+        vae.fc_mu.bias[5] = float("nan")
+    depth, x = _sequence(steps=1)
+    step = StepGraph(vae, memory, actor, tuple(cfg["act_max"]))
+    export_graph(step, (torch.from_numpy(depth[0]).reshape(1, 1, 256, 256), torch.from_numpy(x[:1]),
+                        *memory.initial_state(1)),
+                 model_copy / "step.onnx", ["depth_u8", "x_t", "h_in", "c_in"],
+                 ["action", "action_raw", "z_t", "z_vae", "h_out", "c_out"])
+    _resign(model_copy)
+    pol = OnnxPolicy.load(model_copy, CPU_CFG, fused=True, warmup_steps=0)
+    with pytest.raises(NonFiniteOutputError) as err:
+        pol.step(depth[0], x[0])
+    assert err.value.graph == "step" and err.value.output == "z_vae"
     assert not np.any(pol.state[0]) and not np.any(pol.state[1]), "memory must not advance on a non-finite tick"
 
 

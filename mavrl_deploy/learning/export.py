@@ -32,6 +32,8 @@ from torch import nn
 
 from mavrl_deploy import __version__ as MAVRL_VERSION
 from mavrl_deploy.learning.checkpoint import CHECKPOINT_FILES, POLICY_PERIOD_S, load_checkpoint
+from mavrl_deploy.learning.encoder_stem import space_to_depth_stem, stem_matches
+from mavrl_deploy.learning.vae import IMAGE_SIZE_PX
 from mavrl_deploy.manifest import (
     GRAPH_FILES,
     MANIFEST_FILE,
@@ -85,20 +87,30 @@ class ExportReport:
 class EncoderGraph(nn.Module):
     """depth_u8 (1,1,256,256) uint8 -> z_vae (1,64): the VAE mean of the image scaled to [0,1] as in training.
 
-    The /255 is folded into the first convolution's weights (conv(x / 255, w) = conv(x, w / 255)), on a copy
-    of the VAE: one elementwise pass over the 65,536 pixels less per tick (bench/policy_latency.py), at a
-    difference of a few float ulps that the parity check covers.
+    The /255 is folded into the first convolution's weights (conv(x / 255, w) = conv(x, w / 255)): one
+    elementwise pass over the 65,536 pixels less per tick. The first two convolutions are exported in the
+    space-to-depth form of learning.encoder_stem, which ONNX Runtime's CPU kernels run faster. Both change the
+    order of the sums only, a few float ulps that the parity check covers.
     """
 
     def __init__(self, vae: nn.Module):
         super().__init__()
         self.vae = copy.deepcopy(vae)
-        first = next(m for m in self.vae.encoder if isinstance(m, nn.Conv2d))
-        with torch.no_grad():
-            first.weight.div_(255.0)
+        scale = 1.0 / 255.0
+        probe = torch.randint(0, 256, (1, 1, IMAGE_SIZE_PX, IMAGE_SIZE_PX),
+                              generator=torch.Generator().manual_seed(0)).to(torch.float32)
+        stem = space_to_depth_stem(self.vae.encoder, scale)
+        # A stem the rewrite does not hold for is exported as it is (slower, never wrong).
+        self.stem_rewritten = stem is not None and stem_matches(self.vae.encoder, stem, probe, scale)
+        if not self.stem_rewritten:
+            stem = copy.deepcopy(self.vae.encoder)
+            first = next(m for m in stem if isinstance(m, nn.Conv2d))
+            with torch.no_grad():
+                first.weight.mul_(scale)
+        self.convs = stem
 
     def forward(self, depth_u8: torch.Tensor) -> torch.Tensor:
-        return self.vae.encode(depth_u8.to(torch.float32))[0]
+        return self.vae.fc_mu(self.convs(depth_u8.to(torch.float32)).flatten(1))
 
 
 class MemoryGraph(nn.Module):
