@@ -39,6 +39,8 @@ def test_a_stem_the_rewrite_does_not_hold_for_is_left_alone():
     stride_one = nn.Sequential(nn.Conv2d(1, 8, 4, 2), nn.ReLU(), nn.Conv2d(8, 16, 3, 1))
     assert space_to_depth_stem(padded) is None
     assert space_to_depth_stem(stride_one) is None
+    normed = nn.Sequential(nn.Conv2d(1, 8, 4, 2), nn.BatchNorm2d(8), nn.Conv2d(8, 16, 4, 2))
+    assert space_to_depth_stem(normed) is None
     vae = VAE().eval()
     vae.encoder[2] = nn.Conv2d(8, 16, 4, 2, padding=1)       # 127 -> 63 -> 30: the layers after still fit
     graph = EncoderGraph(vae)

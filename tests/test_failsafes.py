@@ -145,6 +145,22 @@ def test_nan_network_output_brakes(flight_models, empty_world, tmp_path):
     assert_safe_end(f, "landed")
 
 
+def test_nan_encoder_output_brakes(flight_models, empty_world, tmp_path):
+    # The depth worker encodes each frame; a NaN code must stop the policy (the LSTM would turn it into a finite,
+    # meaningless action: policy.py), brake, then land.
+    cfg = small_config(brake_timeout_s=2.0)
+    f = fly_with_fault(cfg, empty_world, flight_models["nan_encoder"], tmp_path, lambda *a: None)
+    codes = f.result.event_codes()
+    assert "nonfinite_policy" in codes, codes
+    assert f.result.phase == Phase.DONE and "abort_requested" not in codes
+    assert f.loop.stats.policy_failures > 0 and f.loop.stats.policy_steps == 0
+    assert "nonfinite_policy" in logged_codes(f)
+    with FlightLogReader(f.log_path) as reader:
+        texts = [m.payload["message"] for m in reader.messages(["/log"])]
+    assert any("encoder.onnx output 'z_vae' is not finite" in t for t in texts), texts
+    assert_safe_end(f, "landed")
+
+
 def test_geofence_breach_brakes_then_lands(flight_models, empty_world, tmp_path):
     cfg = small_config(geofence_radius_m=16.0)
     holder = {}

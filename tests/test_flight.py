@@ -113,17 +113,58 @@ def corrupt_model(src: Path, dst: Path) -> Path:
     return dst
 
 
+NAN_ENCODER_MAX_PIXEL = 200.0  # an image whose brightest (farthest) pixel is above this -> NaN code
+
+
+def corrupt_encoder(src: Path, dst: Path) -> Path:
+    """Copy of model folder `src` whose encoder.onnx adds sqrt(-relu(max(depth_u8) - 200)) to z_vae: NaN on any
+    image that sees something far (every flight image: the sky reads 255), finite (-0) on the loader's uniform
+    mid-range warm-up image; the manifest is re-hashed so it loads."""
+    import onnx
+    from onnx import helper
+
+    from mavrl_deploy.manifest import hash_folder, read_manifest, write_manifest
+
+    if dst.exists():
+        shutil.rmtree(dst)
+    shutil.copytree(src, dst)
+    path = dst / "encoder.onnx"
+    model = onnx.load(path)
+    g = model.graph
+    producer = next(n for n in g.node if "z_vae" in n.output)
+    producer.output[list(producer.output).index("z_vae")] = "z_clean"
+    g.initializer.append(helper.make_tensor("nan_max_pixel", onnx.TensorProto.FLOAT, [], [NAN_ENCODER_MAX_PIXEL]))
+    g.node.extend([
+        helper.make_node("Cast", ["depth_u8"], ["nan_depth"], to=onnx.TensorProto.FLOAT),
+        helper.make_node("ReduceMax", ["nan_depth"], ["nan_far"], keepdims=0),
+        helper.make_node("Sub", ["nan_far", "nan_max_pixel"], ["nan_excess"]),
+        helper.make_node("Relu", ["nan_excess"], ["nan_pos"]),
+        helper.make_node("Neg", ["nan_pos"], ["nan_neg"]),
+        helper.make_node("Sqrt", ["nan_neg"], ["nan_term"]),
+        helper.make_node("Add", ["z_clean", "nan_term"], ["z_vae"]),
+    ])
+    onnx.checker.check_model(model)
+    path.chmod(0o644)
+    onnx.save(model, path)
+    m = read_manifest(dst)
+    write_manifest(dst, dataclasses.replace(m, files=hash_folder(dst)))
+    return dst
+
+
 def build_models(base: Path) -> dict[str, Path]:
-    """{'goal': goal-seeking model folder, 'nan': its corrupted copy}, built once per test session under base."""
+    """{'goal': goal-seeking model folder, 'nan': its copy with a NaN action, 'nan_encoder': its copy with a NaN
+    code}, built once per test session under base."""
     from mavrl_deploy.learning.export import export_model
 
-    goal, nan = base / "goal_model", base / "nan_model"
+    goal, nan, nan_encoder = base / "goal_model", base / "nan_model", base / "nan_encoder_model"
     if not (goal / "manifest.json").is_file():
         ckpt = goal_seeking_checkpoint(base / "ckpt")
         export_model(ckpt, goal, n_sequences=1, steps=20, fused="never", log=lambda *a, **k: None, overwrite=True)
     if not (nan / "manifest.json").is_file():
         corrupt_model(goal, nan)
-    return {"goal": goal, "nan": nan}
+    if not (nan_encoder / "manifest.json").is_file():
+        corrupt_encoder(goal, nan_encoder)
+    return {"goal": goal, "nan": nan, "nan_encoder": nan_encoder}
 
 
 def mission_goal(world, cfg: DroneConfig, ahead_m: float = 3.0) -> np.ndarray:

@@ -12,13 +12,16 @@ The same arithmetic in another layout avoids both. Write conv1's output rows and
   its weights conv2's taps regrouped by phase.
 Both are exact rewrites of the sums (only their order differs, a few float ulps; export's parity check covers
 it). conv1' does 2.25x conv1's multiplies, on a layer that is the cheapest of the six; the reorder and the
-slow kernel go (bench/policy_latency.py: about 10 % off the encoder).
+slow kernel go: the fused tick takes 0.89x the time (paired ticks of the two step.onnx, same process).
 """
 
 from __future__ import annotations
 
 import torch
 from torch import nn
+
+# Activations that act on each value alone, so they commute with the re-arrangement.
+_ELEMENTWISE = (nn.ReLU, nn.LeakyReLU, nn.ELU, nn.GELU, nn.SiLU, nn.Tanh, nn.Sigmoid, nn.Identity)
 
 
 def _plain(conv: nn.Module) -> bool:
@@ -35,7 +38,7 @@ def space_to_depth_stem(layers: nn.Sequential, input_scale: float = 1.0) -> nn.S
     the stem is not of the form the rewrite holds for (conv2 of stride 2 and an even kernel, both plain).
     The caller checks the result against the original on a probe image (`stem_matches`).
     """
-    if len(layers) < 3 or not (_plain(layers[0]) and _plain(layers[2])) or isinstance(layers[1], nn.Conv2d):
+    if len(layers) < 3 or not (_plain(layers[0]) and _plain(layers[2])) or not isinstance(layers[1], _ELEMENTWISE):
         return None
     c1, act, c2 = layers[0], layers[1], layers[2]
     k1, s1 = c1.kernel_size[0], c1.stride[0]
