@@ -82,6 +82,16 @@ def logged_codes(f) -> list[str]:
         return [m.payload["code"] for m in reader.messages(["/supervisor/event"])]
 
 
+def assert_nonfinite_brake_then_land(f) -> None:
+    """A non-finite network output braked (nonfinite_policy, also in the log), then the flight landed safely."""
+    codes = f.result.event_codes()
+    assert "nonfinite_policy" in codes, codes
+    assert f.result.phase == Phase.DONE and "abort_requested" not in codes
+    assert f.loop.stats.policy_failures > 0
+    assert "nonfinite_policy" in logged_codes(f)
+    assert_safe_end(f, "landed")
+
+
 def test_stale_depth_brakes_then_lands(flight_models, empty_world, tmp_path):
     cfg = small_config(brake_timeout_s=2.0)
     holder = {}
@@ -137,12 +147,7 @@ def test_stale_telemetry_hands_over_to_autopilot_failsafe(flight_models, empty_w
 def test_nan_network_output_brakes(flight_models, empty_world, tmp_path):
     cfg = small_config(brake_timeout_s=2.0)
     f = fly_with_fault(cfg, empty_world, flight_models["nan"], tmp_path, lambda *a: None)
-    codes = f.result.event_codes()
-    assert "nonfinite_policy" in codes, codes
-    assert f.result.phase == Phase.DONE and "abort_requested" not in codes
-    assert f.loop.stats.policy_failures > 0
-    assert "nonfinite_policy" in logged_codes(f)
-    assert_safe_end(f, "landed")
+    assert_nonfinite_brake_then_land(f)
 
 
 def test_nan_encoder_output_brakes(flight_models, empty_world, tmp_path):
@@ -150,15 +155,11 @@ def test_nan_encoder_output_brakes(flight_models, empty_world, tmp_path):
     # meaningless action: policy.py), brake, then land.
     cfg = small_config(brake_timeout_s=2.0)
     f = fly_with_fault(cfg, empty_world, flight_models["nan_encoder"], tmp_path, lambda *a: None)
-    codes = f.result.event_codes()
-    assert "nonfinite_policy" in codes, codes
-    assert f.result.phase == Phase.DONE and "abort_requested" not in codes
-    assert f.loop.stats.policy_failures > 0 and f.loop.stats.policy_steps == 0
-    assert "nonfinite_policy" in logged_codes(f)
+    assert_nonfinite_brake_then_land(f)
+    assert f.loop.stats.policy_steps == 0
     with FlightLogReader(f.log_path) as reader:
         texts = [m.payload["message"] for m in reader.messages(["/log"])]
     assert any("encoder.onnx output 'z_vae' is not finite" in t for t in texts), texts
-    assert_safe_end(f, "landed")
 
 
 def test_geofence_breach_brakes_then_lands(flight_models, empty_world, tmp_path):

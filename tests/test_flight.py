@@ -75,9 +75,9 @@ def goal_seeking_checkpoint(directory: Path, seed: int = 0) -> Path:
                            {"training": {"kind": "goal-seeking test actor (tests/test_flight.py)"}})
 
 
-def corrupt_model(src: Path, dst: Path) -> Path:
-    """Copy of model folder `src` whose policy.onnx adds sqrt(-relu(x_t[0] - 0.5)) to the action: NaN while the
-    goal is over 0.65 m away, finite (-0) on the loader's zero warm-up input; the manifest is re-hashed so it loads."""
+def _add_nan_term(src: Path, dst: Path, graph_file: str, output: str, initializers: list, excess_nodes: list) -> Path:
+    """Copy of model folder `src` whose `graph_file` adds sqrt(-relu(nan_excess)) to `output`: NaN where the
+    `excess_nodes` (which end in "nan_excess") give a positive value, -0 elsewhere; re-hashed so it loads."""
     import onnx
     from onnx import helper
 
@@ -86,24 +86,18 @@ def corrupt_model(src: Path, dst: Path) -> Path:
     if dst.exists():
         shutil.rmtree(dst)
     shutil.copytree(src, dst)
-    path = dst / "policy.onnx"
+    path = dst / graph_file
     model = onnx.load(path)
     g = model.graph
-    producer = next(n for n in g.node if "action" in n.output)
-    producer.output[list(producer.output).index("action")] = "action_clean"
-    g.initializer.extend([
-        helper.make_tensor("nan_starts", onnx.TensorProto.INT64, [1], [0]),
-        helper.make_tensor("nan_ends", onnx.TensorProto.INT64, [1], [1]),
-        helper.make_tensor("nan_axes", onnx.TensorProto.INT64, [1], [1]),
-        helper.make_tensor("nan_speed", onnx.TensorProto.FLOAT, [1], [NAN_LOG_D_HOR]),
-    ])
+    producer = next(n for n in g.node if output in n.output)
+    producer.output[list(producer.output).index(output)] = f"{output}_clean"
+    g.initializer.extend(initializers)
     g.node.extend([
-        helper.make_node("Slice", ["x_t", "nan_starts", "nan_ends", "nan_axes"], ["nan_v"]),
-        helper.make_node("Sub", ["nan_v", "nan_speed"], ["nan_excess"]),
+        *excess_nodes,
         helper.make_node("Relu", ["nan_excess"], ["nan_pos"]),
         helper.make_node("Neg", ["nan_pos"], ["nan_neg"]),
         helper.make_node("Sqrt", ["nan_neg"], ["nan_term"]),
-        helper.make_node("Add", ["action_clean", "nan_term"], ["action"]),
+        helper.make_node("Add", [f"{output}_clean", "nan_term"], [output]),
     ])
     onnx.checker.check_model(model)
     path.chmod(0o644)
@@ -111,6 +105,23 @@ def corrupt_model(src: Path, dst: Path) -> Path:
     m = read_manifest(dst)
     write_manifest(dst, dataclasses.replace(m, files=hash_folder(dst)))
     return dst
+
+
+def corrupt_model(src: Path, dst: Path) -> Path:
+    """Copy of model folder `src` whose policy.onnx adds sqrt(-relu(x_t[0] - 0.5)) to the action: NaN while the
+    goal is over 0.65 m away, finite (-0) on the loader's zero warm-up input; the manifest is re-hashed so it loads."""
+    import onnx
+    from onnx import helper
+
+    return _add_nan_term(src, dst, "policy.onnx", "action", [
+        helper.make_tensor("nan_starts", onnx.TensorProto.INT64, [1], [0]),
+        helper.make_tensor("nan_ends", onnx.TensorProto.INT64, [1], [1]),
+        helper.make_tensor("nan_axes", onnx.TensorProto.INT64, [1], [1]),
+        helper.make_tensor("nan_speed", onnx.TensorProto.FLOAT, [1], [NAN_LOG_D_HOR]),
+    ], [
+        helper.make_node("Slice", ["x_t", "nan_starts", "nan_ends", "nan_axes"], ["nan_v"]),
+        helper.make_node("Sub", ["nan_v", "nan_speed"], ["nan_excess"]),
+    ])
 
 
 NAN_ENCODER_MAX_PIXEL = 200.0  # an image whose brightest (farthest) pixel is above this -> NaN code
@@ -123,32 +134,13 @@ def corrupt_encoder(src: Path, dst: Path) -> Path:
     import onnx
     from onnx import helper
 
-    from mavrl_deploy.manifest import hash_folder, read_manifest, write_manifest
-
-    if dst.exists():
-        shutil.rmtree(dst)
-    shutil.copytree(src, dst)
-    path = dst / "encoder.onnx"
-    model = onnx.load(path)
-    g = model.graph
-    producer = next(n for n in g.node if "z_vae" in n.output)
-    producer.output[list(producer.output).index("z_vae")] = "z_clean"
-    g.initializer.append(helper.make_tensor("nan_max_pixel", onnx.TensorProto.FLOAT, [], [NAN_ENCODER_MAX_PIXEL]))
-    g.node.extend([
+    return _add_nan_term(src, dst, "encoder.onnx", "z_vae", [
+        helper.make_tensor("nan_max_pixel", onnx.TensorProto.FLOAT, [], [NAN_ENCODER_MAX_PIXEL]),
+    ], [
         helper.make_node("Cast", ["depth_u8"], ["nan_depth"], to=onnx.TensorProto.FLOAT),
         helper.make_node("ReduceMax", ["nan_depth"], ["nan_far"], keepdims=0),
         helper.make_node("Sub", ["nan_far", "nan_max_pixel"], ["nan_excess"]),
-        helper.make_node("Relu", ["nan_excess"], ["nan_pos"]),
-        helper.make_node("Neg", ["nan_pos"], ["nan_neg"]),
-        helper.make_node("Sqrt", ["nan_neg"], ["nan_term"]),
-        helper.make_node("Add", ["z_clean", "nan_term"], ["z_vae"]),
     ])
-    onnx.checker.check_model(model)
-    path.chmod(0o644)
-    onnx.save(model, path)
-    m = read_manifest(dst)
-    write_manifest(dst, dataclasses.replace(m, files=hash_folder(dst)))
-    return dst
 
 
 def build_models(base: Path) -> dict[str, Path]:
