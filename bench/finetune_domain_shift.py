@@ -1,4 +1,4 @@
-"""Issue 10's acceptance, end to end: record flights in a shifted sim domain, fine-tune the encoder, compare errors and flights.
+"""Fine-tuning across a domain shift: record flights in a shifted sim domain, fine-tune the encoder, compare errors and flights.
 
 Two shifted domains (--domain), both with the D435i in its 424x240 @ 15 fps depth mode while the shipped model
 was trained on the parametric error model at the 256x256 training camera:

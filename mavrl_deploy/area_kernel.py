@@ -2,7 +2,7 @@
 
 depth.preprocess_depth maps every flight frame onto the network view in the depth worker thread. In numpy
 that is a table lookup, cv2.integral and a dozen whole-array operations, each a round trip through memory
-and most of them holding the GIL: the flight loop's thread then waits for it (session 6: 2-4 ms stalls in
+and most of them holding the GIL: the flight loop's thread then waits for it (2-4 ms stalls in
 the ticks that overlapped a frame). This kernel does the same arithmetic in the same order, so its output
 is bit-identical to the numpy path it replaced (tests/test_depth.py holds that path as the reference), and
 `nogil=True` lets the loop run while it works. Compiled once per machine (numba's on-disk cache) on first use

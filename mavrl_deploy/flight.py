@@ -33,7 +33,7 @@ stops feeding the watchdog and systemd restarts it), turns `request_abort()` (SI
 abort (land when flying), and releases the link, the camera and the log in `finally`. Tick time (policy +
 MPC + send, the whole tick) is measured with perf_counter and logged on /loop_timing.
 
-What is not control stays out of the tick (issue 8: tick p99 <= 5 ms): depth frames are preprocessed by a
+What is not control stays out of the tick (target: tick p99 <= 5 ms): depth frames are preprocessed by a
 `sensors.worker.DepthWorker` thread as they arrive, re-levelled first when policy.gravity_align (with the
 telemetry attitude at exposure, `AttitudeHistory`), and encoded there too (`OnnxPolicy.encode`, the VAE: 30
 frames a second, ~1-1.5 ms each, ONNX Runtime releasing the GIL); the policy step takes the newest prepared
@@ -47,7 +47,7 @@ interval (GIL_SWITCH_S) so that a thread caught mid-record hands it back within 
 freezes what start-up built out of the garbage collector's reach and runs the collector between ticks
 instead of inside them.
 
-Starvation (issue 12): MPC setpoints are only safe from a live loop (PX4 keeps flying the last one until
+Starvation: MPC setpoints are only safe from a live loop (PX4 keeps flying the last one until
 COM_OF_LOSS_T, and it was computed for one period), so `StarvationMonitor` watches the deadline misses
 (flight.starve_*). Starved while the policy flies: the loop stops running the policy and the MPC and holds
 the vehicle on the autopilot's own position controller (brake, then hold where it stopped), which stays sane

@@ -12,7 +12,7 @@ Conventions (REP-103 for ours, MAVLink for theirs):
 
 All functions are pure and accept arrays of shape (..., 3) or (..., 4). A single vector or quaternion (the
 flight loop's case, several hundred calls a second) takes a scalar path: numpy's per-call overhead on a
-4-element array is ~10x the arithmetic (session 5: quaternion helpers were 0.4 ms of a 3.4 ms tick).
+4-element array is ~10x the arithmetic (the quaternion helpers were 0.4 ms of a 3.4 ms tick before).
 """
 
 from __future__ import annotations

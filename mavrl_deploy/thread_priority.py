@@ -3,7 +3,7 @@
 The loop sleeps to each 10 ms deadline and then needs ~2 ms of CPU at once; the depth worker, the log writer
 (and, in a dry run, the simulator) need more CPU in all but none of it by a deadline. Linux's EEVDF scheduler
 (6.6+) lets a running task finish its slice (~1.4 ms on a 2-core machine, 3 ms on larger ones) before a waking
-one of equal priority runs, so a tick that woke behind a helper started that late (session 6: 2-4 ms wall-time
+one of equal priority runs, so a tick that woke behind a helper started that late (2-4 ms wall-time
 stalls with 1.7 ms of CPU in the slowest ticks). Two remedies, both without privileges:
 - `prioritize_this_thread()`, in the loop's thread: a short custom slice (sched_setattr's sched_runtime, Linux
   6.12+), which lets it preempt a longer-slice task on wake-up. Ignored by older kernels (CFS preempts on

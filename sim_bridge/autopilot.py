@@ -1,7 +1,7 @@
 """A PX4-like MAVLink 2 autopilot over UDP that flies the simulated quadrotor, in real time or in lockstep.
 
-Towards a companion computer it behaves like PX4 SITL as observed in ../shared/PX4_BEHAVIOUR.md and
-../shared/fixtures/px4_sih_companion.tlog:
+Towards a companion computer it behaves like PX4 SITL as observed (docs/px4.md) and
+recorded in tests/fixtures/px4_sih_companion.tlog:
 
 Link and identity
 - listens on UDP 14580 and sends to 127.0.0.1:14540 (PX4's onboard link), both overridable; it also

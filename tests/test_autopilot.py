@@ -1,6 +1,6 @@
 """The PX4-like sim autopilot over real UDP sockets, driven by a pymavlink client, in lockstep (and once in real time).
 
-Every acceptance item of issue 4 for the autopilot is here: hover on rates + thrust, OFFBOARD/arming refusal,
+Every acceptance item for the autopilot is here: hover on rates + thrust, OFFBOARD/arming refusal,
 offboard loss -> failsafe, disarm refused in flight, crash reported, the tlog comparison and the FRD roll sign.
 """
 
@@ -9,10 +9,10 @@ import os
 import socket
 import time
 from collections import Counter, defaultdict
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import PX4_TLOG
 
 os.environ.setdefault("MAVLINK20", "1")  # talk MAVLink 2 like a PX4 companion
 
@@ -35,8 +35,7 @@ from sim_bridge.autopilot import (  # noqa: E402
     px4_custom_mode,
 )
 
-TLOG = Path(os.environ.get("MAVRL_SHARED", Path(__file__).resolve().parent.parent.parent / "shared")) / \
-    "fixtures" / "px4_sih_companion.tlog"
+TLOG = PX4_TLOG
 ACCEPTED, TEMP_REJECTED, UNSUPPORTED = 0, 1, 3
 ARM, SET_MODE = 400, 176
 
@@ -573,7 +572,6 @@ def read_tlog():
     return {k: v / (t1 - t0) for k, v in counts.items()}, heartbeats, acks, texts, sources, odometry
 
 
-@pytest.mark.skipif(not TLOG.exists(), reason=f"fixture {TLOG} not found (set MAVRL_SHARED)")
 def test_telemetry_matches_the_px4_tlog(cfg, link):
     """Replay the tlog's session against the sim (same commands, same order) and compare what comes back."""
     px4_rates, px4_heartbeats, px4_acks, px4_texts, px4_sources, px4_odometry = read_tlog()

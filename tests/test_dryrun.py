@@ -92,7 +92,7 @@ def test_missing_model_says_what_to_do(tmp_path):
 
 
 # Two real-time processes on a 2-core machine: a neighbour that takes the CPU for a few hundred ms
-# starves the 100 Hz loop (the same failure the fault-injection work of issue 12 is to make graceful).
+# starves the 100 Hz loop (the failure the starvation failsafe makes graceful: tests/test_loop_starvation.py).
 # Rerun, and count it, rather than loosen the 50 Hz and arrival requirements.
 @pytest.mark.integration
 @pytest.mark.flaky(reruns=2)

@@ -1,5 +1,5 @@
 """`mavrl finetune` (mavrl_deploy/learning/finetune.py): real MCAP logs, a real exported (random-weight) model, every
-bad input of issue 10, resume, and the export of the result (manifest: parent, logs by sha256, before/after errors).
+bad input, resume, and the export of the result (manifest: parent, logs by sha256, before/after errors).
 
 The logs are written by the flight log writer itself (FlightLogWriter on a ManualClock) from the sim camera's frames
 (212x120, the D435i's aspect and field at 1/16 of the pixels) along a straight flight through a seeded forest, with

@@ -80,6 +80,25 @@ def _write_flight(path: Path, seconds: float = 1.0, cfg: LoggingConfig = CFG, th
     return w
 
 
+def test_a_flush_puts_what_was_logged_on_disk_before_close(tmp_path):
+    """The first record after flush_period_s flushes the file: everything logged so far reads back from the open
+    file (what a SIGKILL would leave), counted in stats().flushes."""
+    path = tmp_path / "open.mcap"
+    clock = ManualClock(50.0)
+    w = FlightLogWriter(path, clock, replace(CFG, flush_period_s=0.05), threaded=False)
+    try:
+        w.log_text(clock.now(), "before the period")
+        time.sleep(0.1)
+        w.log_text(clock.now(), "after the period")
+        assert w.stats().flushes >= 1
+        with FlightLogReader(path) as r:
+            texts = [m.payload["message"] for m in r.messages(["/log"])]
+            assert not r.complete, "no footer yet: the writer is still open"
+        assert texts == ["before the period", "after the period"]
+    finally:
+        w.close()
+
+
 def _check_against_schema(payload: dict, schema: dict, where: str) -> None:
     """A small structural JSON-schema check (keys and primitive types); enough to catch drift."""
     props = schema.get("properties")
@@ -103,7 +122,7 @@ def test_round_trip_with_mcaps_reader_and_schemas(tmp_path):
     w = _write_flight(path)
     st_ = w.stats()
     assert st_.failure is None and st_.dropped == 0 and st_.lost == 0 and st_.encode_errors == 0
-    assert st_.written == st_.queued and st_.flushes >= 0
+    assert st_.written == st_.queued
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()

@@ -1,4 +1,4 @@
-"""A starved control loop (issue 12): injected delays -> deadline misses -> the loop degrades to the autopilot's position
+"""A starved control loop: injected delays -> deadline misses -> the loop degrades to the autopilot's position
 control, says so, and resumes the policy when healthy again, or lands if it stays starved (lockstep sim over real UDP).
 
 The delay is injected at the lowest level the loop has: `FlightLoop.delay_s` holds every tick on the clock before it

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SHARED_DIR
+from conftest import PX4_TLOG
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -41,7 +41,7 @@ from mavrl_deploy.mavlink_link import (
 )
 from mavrl_deploy.records import RateThrustCommand
 
-TLOG = SHARED_DIR / "fixtures" / "px4_sih_companion.tlog"
+TLOG = PX4_TLOG
 
 
 # --- the fixture tlog: real PX4 SITL bytes ----------------------------------------------------------
@@ -49,8 +49,6 @@ TLOG = SHARED_DIR / "fixtures" / "px4_sih_companion.tlog"
 
 @pytest.fixture(scope="module")
 def replay():
-    if not TLOG.is_file():
-        pytest.skip(f"{TLOG} not present (set MAVRL_SHARED)")
     snapshots, types = [], []
     parser = None
     for mtype, tm, p in replay_tlog(TLOG):

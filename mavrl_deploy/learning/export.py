@@ -50,7 +50,7 @@ from mavrl_deploy.manifest import (
 )
 
 OPSET = 17  # run in full by ONNX Runtime >= 1.14 and TensorRT >= 8.5 (JetPack 5.1)
-PARITY_TOLERANCE = 1e-4  # max |action_onnx - action_torch| after scaling to physical units (issue 6)
+PARITY_TOLERANCE = 1e-4  # max |action_onnx - action_torch| after scaling to physical units
 PARITY_STEPS = 200
 PARITY_SEQUENCES = 2
 ACTION_NAMES = ("accel_forward_m_s2", "accel_left_m_s2", "accel_up_m_s2", "yaw_rate_rad_s")

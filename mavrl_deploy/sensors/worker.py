@@ -1,6 +1,6 @@
 """The depth worker: reads a DepthSource in its own thread and preprocesses each new frame into the network input, off the loop.
 
-The flight loop's tick must stay within a few milliseconds (issue 8: policy tick + MPC + send, p99 <= 5 ms),
+The flight loop's tick must stay within a few milliseconds (policy tick + MPC + send, p99 <= 5 ms),
 and mapping an 848x480 D435i frame onto the 256x256 network view costs 2-5 ms on a small CPU. So the
 worker polls the source (a `DepthSource`: `latest()` never blocks) every `poll_s`, and when a new frame
 appears runs `depth.preprocess_depth` on it (and, with `encode`, the policy's encoder: see flight.py) and
@@ -51,7 +51,7 @@ MAX_SAMPLES = 100_000
 # enough for it: the slowest of this many recent runs of that stage, and a guess before the first. Whole, a
 # frame (~6 ms on this machine's CPU, 9 ms at p90 under load) rarely fits the slack of a 100 Hz loop (~8 ms), so
 # a whole-frame wait gave up and ran into the next tick, where its OpenCV work took the loop's core (a 2-4 ms
-# wall-time stall in 20% of the avoid-phase ticks, session 6); each stage alone fits.
+# wall-time stall in 20% of the avoid-phase ticks); each stage alone fits.
 PREP_HISTORY = 10
 FIRST_STAGE_GUESS_MS = 2.0
 STAGES = ("relevel", "preprocess", "encode")
