@@ -392,11 +392,11 @@ def check_config(cfg: DroneConfig, train_hfov_deg: float = TRAIN_HFOV_DEG, valid
 
 
 def check_file(path: str | Path) -> tuple[DroneConfig | None, list[Finding]]:
-    """Schema (load_config) then physics; a schema failure is one error finding and no config."""
-    from mavrl_deploy.config import load_config
+    """Schema (load_drone_config) then physics; a schema failure is one error finding and no config."""
+    from mavrl_deploy.config import load_drone_config
 
     try:
-        cfg = load_config(path)
+        cfg = load_drone_config(path)
     except ConfigError as exc:
         return None, [_err("schema", str(exc))]
     return cfg, check_config(cfg)

@@ -10,9 +10,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import stat
 import sys
 import types
 import typing
+import unicodedata
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,9 +31,10 @@ class ConfigError(ValueError):
 
 
 def spec(default: Any, lo: float | None = None, hi: float | None = None, doc: str = "",
-         choices: tuple[str, ...] | None = None, length: int | None = None) -> Any:
-    """A dataclass field with its allowed range (inclusive), choices or list length."""
-    meta = {"lo": lo, "hi": hi, "doc": doc, "choices": choices, "length": length}
+         choices: tuple[str, ...] | None = None, length: int | None = None, path: bool = False) -> Any:
+    """A dataclass field with its allowed range (inclusive), choices or list length; path=True for a file or
+    folder (a relative one may not climb out of the folder it is read against with `..`)."""
+    meta = {"lo": lo, "hi": hi, "doc": doc, "choices": choices, "length": length, "path": path}
     if isinstance(default, (list, tuple)):
         return field(default_factory=lambda d=tuple(default): d, metadata=meta)
     return field(default=default, metadata=meta)
@@ -123,7 +127,7 @@ class MavlinkConfig:
     target_system: int = spec(1, 1, 255, "autopilot system id")
     target_component: int = spec(1, 0, 255, "autopilot component id")
     heartbeat_hz: float = spec(1.0, 0.5, 10.0, "our heartbeat rate")
-    signing_key_file: str = spec("", doc="MAVLink 2 signing secret (32 bytes, mode 0600); empty = off")
+    signing_key_file: str = spec("", doc="MAVLink 2 signing secret (32 bytes, mode 0600); empty = off", path=True)
     heartbeat_timeout_s: float = spec(10.0, 0.5, 300.0, "wait this long for the autopilot's first heartbeat")
     command_timeout_s: float = spec(1.0, 0.05, 10.0, "wait this long for COMMAND_ACK before resending")
     command_retries: int = spec(3, 0, 10, "resends of an unacknowledged COMMAND_LONG")
@@ -237,7 +241,8 @@ class MpcConfig:
 class PolicyConfig:
     """ONNX Runtime execution of the model."""
 
-    model_dir: str = spec("models/default", doc="model folder with manifest.json (relative to the package root or absolute)")
+    model_dir: str = spec("models/default", doc="model folder with manifest.json (relative to the package root or absolute)",
+                          path=True)
     providers: tuple[str, ...] = spec(("CPUExecutionProvider",),
                                       doc="ONNX Runtime providers in order of preference")
     intra_op_threads: int = spec(1, 1, 64, "ONNX Runtime intra-op threads")
@@ -248,7 +253,7 @@ class PolicyConfig:
 class LoggingConfig:
     """MCAP flight logs."""
 
-    directory: str = spec("logs", doc="where flight logs go")
+    directory: str = spec("logs", doc="where flight logs go", path=True)
     flush_period_s: float = spec(1.0, 0.05, 60.0, "a killed process loses at most this much")
     depth_rate_hz: float = spec(10.0, 0.0, 30.0, "depth images logged per second")
     recon_rate_hz: float = spec(1.0, 0.0, 10.0, "decoder reconstructions logged per second; 0 = off")
@@ -316,6 +321,15 @@ def _describe_range(meta: dict) -> str:
     return "any"
 
 
+# Unicode control, format (bidi overrides, zero-width) and line/paragraph separator characters.
+_UNPRINTABLE = frozenset({"Cc", "Cf", "Zl", "Zp"})
+# A calibration file is a few kB; this bounds what a wrong path (/dev/zero, a disk image) can make us read.
+MAX_CONFIG_BYTES = 1 << 20
+# The tables a drone's calibration file must have: its airframe, its camera and its autopilot link have no
+# default that is right for any particular drone (the rest do: calibration/README.md).
+REQUIRED_TABLES = ("airframe", "camera", "mavlink")
+
+
 def _check_scalar(where: str, key: str, value: Any, typ: type, meta: dict) -> Any:
     rng = _describe_range(meta)
     if typ is bool:
@@ -327,6 +341,13 @@ def _check_scalar(where: str, key: str, value: Any, typ: type, meta: dict) -> An
             raise ConfigError(f"{where}: {key} = {value!r} is not a string; expected {rng}")
         if meta.get("choices") and value not in meta["choices"]:
             raise ConfigError(f"{where}: {key} = {value!r} is out of range; expected {rng}")
+        bad = next((c for c in value if unicodedata.category(c) in _UNPRINTABLE), None)
+        if bad is not None:     # printed in logs and on terminals: an escape sequence there rewrites what is shown
+            raise ConfigError(f"{where}: {key} = {value!r} contains the control character {bad!r}; expected "
+                              "printable text")
+        if meta.get("path") and not os.path.isabs(value) and ".." in Path(value).parts:
+            raise ConfigError(f"{where}: {key} = {value!r} climbs out of its base folder with '..'; expected a "
+                              "path inside it, or an absolute path")
         return value
     if typ is int:
         if isinstance(value, bool) or not isinstance(value, int):
@@ -388,25 +409,71 @@ def from_dict(cls: type, table: dict, where: str = "<dict>") -> Any:
     return _build(cls, table, where, "")
 
 
-def load_config(path: str | Path, cls: type = DroneConfig) -> Any:
-    """Load a TOML calibration file into a frozen dataclass; raises ConfigError naming file and key."""
-    path = Path(path)
+def _read_config_bytes(path: Path) -> bytes:
+    """The file's bytes: a regular file of at most MAX_CONFIG_BYTES (a FIFO or a device is refused, not read)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        # O_NONBLOCK: opening a FIFO with no writer would otherwise wait forever.
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read config: {exc.strerror}") from exc
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = "a folder" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode) else \
+                "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "not a regular file"
+            raise ConfigError(f"{path}: is {kind}; expected a TOML calibration file")
+        data = b""
+        while len(data) <= MAX_CONFIG_BYTES:
+            chunk = os.read(fd, MAX_CONFIG_BYTES + 1 - len(data))
+            if not chunk:
+                break
+            data += chunk
+        if len(data) > MAX_CONFIG_BYTES:
+            raise ConfigError(f"{path}: larger than {MAX_CONFIG_BYTES} bytes; expected a calibration file of a few kB")
+        return data
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc.strerror}") from exc
+    finally:
+        os.close(fd)
+
+
+def _parse_toml(path: Path) -> dict:
+    data = _read_config_bytes(path)
+    try:
+        text = data.decode("utf-8")
     except UnicodeDecodeError as exc:     # TOML is UTF-8 by definition (toml.io 1.0 "Spec")
         raise ConfigError(f"{path}: not UTF-8 text at byte {exc.start} ({exc.reason}); TOML files are UTF-8") from exc
     try:
-        table = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-    return _build(cls, table, str(path), "")
+    except RecursionError as exc:       # tomllib recurses once per nested array or inline table
+        raise ConfigError(f"{path}: not valid TOML: arrays or inline tables nested too deeply") from exc
+
+
+def load_config(path: str | Path, cls: type = DroneConfig) -> Any:
+    """Load a TOML calibration file into a frozen dataclass; raises ConfigError naming file and key."""
+    path = Path(path)
+    return _build(cls, _parse_toml(path), str(path), "")
+
+
+def load_drone_config(path: str | Path) -> DroneConfig:
+    """A drone's calibration file as every command reads it: load_config, and REQUIRED_TABLES present, so an
+    empty or partial file is an error instead of a drone made of defaults."""
+    path = Path(path)
+    table = _parse_toml(path)
+    cfg = _build(DroneConfig, table, str(path), "")
+    missing = [t for t in REQUIRED_TABLES if t not in table]
+    if missing:
+        raise ConfigError(f"{path}: missing the " + ", ".join(f"[{t}]" for t in missing)
+                          + (" table" if len(missing) == 1 else " tables") + "; a drone's calibration file needs "
+                          + ", ".join(f"[{t}]" for t in REQUIRED_TABLES) + " (see calibration/README.md)")
+    return cfg
 
 
 def load_sim_config() -> DroneConfig:
     """The shipped simulated drone (calibration/sim.toml)."""
-    return load_config(SIM_CONFIG_PATH)
+    return load_drone_config(SIM_CONFIG_PATH)
 
 
 def describe(cls: type = DroneConfig, prefix: str = "") -> list[str]:

@@ -220,9 +220,9 @@ def _bench_drone_config(path: str = ""):
     off (logging only; control unchanged)."""
     key = ("cfg", path)
     if key not in _CACHE:
-        from mavrl_deploy.config import load_config, load_sim_config
+        from mavrl_deploy.config import load_drone_config, load_sim_config
 
-        cfg = load_config(path) if path else load_sim_config()
+        cfg = load_drone_config(path) if path else load_sim_config()
         _CACHE[key] = dataclasses.replace(cfg, logging=dataclasses.replace(cfg.logging, depth_rate_hz=0.0, recon_rate_hz=0.0))
     return _CACHE[key]
 

@@ -111,10 +111,10 @@ def _hover(args: argparse.Namespace) -> int:
         hover_samples_from_log,
         plot_hover_fit,
     )
-    from mavrl_deploy.config import AirframeConfig, load_config
+    from mavrl_deploy.config import AirframeConfig, load_drone_config
     from mavrl_deploy.flightlog import FlightLogError
 
-    cfg = load_config(args.config) if args.config else None
+    cfg = load_drone_config(args.config) if args.config else None
     af = cfg.airframe if cfg is not None else AirframeConfig()
     try:
         samples = hover_samples_from_log(args.log, af.motor_time_constant_s)

@@ -18,9 +18,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from mavrl_deploy.config import load_config
+    from mavrl_deploy.config import load_drone_config
 
-    cfg = load_config(args.file)
+    cfg = load_drone_config(args.file)
     print(f"{args.file}: ok ({cfg.name}: {cfg.airframe.mass_kg} kg, camera {cfg.camera.width_px}x"
           f"{cfg.camera.height_px}, mavlink {cfg.mavlink.url})")
     return 0

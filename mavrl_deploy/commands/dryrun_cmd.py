@@ -40,13 +40,13 @@ def _run(args: argparse.Namespace) -> int:
     import logging
     from pathlib import Path
 
-    from mavrl_deploy.config import load_config, load_sim_config
+    from mavrl_deploy.config import load_drone_config, load_sim_config
     from mavrl_deploy.dryrun import DryRunError, dry_run, dry_run_lockstep
     from mavrl_deploy.manifest import ManifestError
     from sim_bridge.server import load_world_arg
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    cfg = load_config(args.config) if args.config else load_sim_config()
+    cfg = load_drone_config(args.config) if args.config else load_sim_config()
     try:
         world = load_world_arg(args.world)
     except (ValueError, OSError) as exc:

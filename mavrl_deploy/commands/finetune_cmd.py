@@ -57,10 +57,10 @@ def _run(args: argparse.Namespace) -> int:
     try:
         cfg = dataclasses.replace(cfg, **overrides)
         if args.config is not None:
-            from mavrl_deploy.config import load_config
+            from mavrl_deploy.config import load_drone_config
             from mavrl_deploy.records import CameraIntrinsics
 
-            drone = load_config(args.config)
+            drone = load_drone_config(args.config)
             expected_camera = CameraIntrinsics.from_config(drone.camera)
             align_camera = drone.camera if drone.policy.gravity_align else None
         report = run_finetune(args.logs, args.model, args.out, run_dir=args.run_dir, cfg=cfg, torch_dir=args.torch,

@@ -56,7 +56,7 @@ def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from mavrl_deploy.clock import MonotonicClock
-    from mavrl_deploy.config import load_config
+    from mavrl_deploy.config import load_drone_config
     from mavrl_deploy.flight import FlightLoop
     from mavrl_deploy.flightlog import FlightLogError, FlightLogWriter, default_log_path
     from mavrl_deploy.manifest import ManifestError
@@ -67,7 +67,7 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.systemd_notify import SystemdNotifier
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    cfg = load_config(args.config)
+    cfg = load_drone_config(args.config)
     if args.mavlink:
         cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, url=args.mavlink))
     if args.log_dir:

@@ -129,7 +129,7 @@ def _env_sets_goal(path: Path) -> bool:
 def install(root: Path | None, user: str, config: Path | None, exec_path: Path | None, force: bool,
             goal: tuple[float, float, float] | None = None) -> int:
     """Write the unit and the config under root (or /), then run (root None) or print the system commands."""
-    from mavrl_deploy.config import CALIBRATION_DIR, load_config
+    from mavrl_deploy.config import CALIBRATION_DIR, load_drone_config
 
     if root is None and os.geteuid() != 0:
         raise ServiceError("installing into / needs root: run it with sudo (or pass --root DIR to stage files)")
@@ -140,7 +140,7 @@ def install(root: Path | None, user: str, config: Path | None, exec_path: Path |
     exe = exec_path or default_exec()
     unit = render_unit(tpl.read_text(encoding="utf-8"), exe, user)
     src_cfg = config or (CALIBRATION_DIR / "example-5inch.toml")
-    load_config(src_cfg)   # never install a file the daemon cannot load (raises ConfigError naming it)
+    load_drone_config(src_cfg)   # never install a file the daemon cannot load (raises ConfigError naming it)
     env_path = _under(base, ENV_FILE)
     if goal is None and not _env_sets_goal(env_path):
         raise ServiceError(f"{env_path} does not set MAVRL_GOAL and no --goal E N U was given; `mavrl fly` needs a goal")

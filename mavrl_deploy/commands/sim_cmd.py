@@ -57,7 +57,7 @@ def _run(args: argparse.Namespace) -> int:
     import sys
     import time
 
-    from mavrl_deploy.config import load_config, load_sim_config
+    from mavrl_deploy.config import load_drone_config, load_sim_config
     from sim_bridge.server import SimServer, load_world_arg
 
     if not args.speed > 0.0:
@@ -72,7 +72,7 @@ def _run(args: argparse.Namespace) -> int:
         except SigningKeyError as exc:
             print(f"mavrl sim: --signing-key: {exc}", file=sys.stderr)
             return 2
-    cfg = load_config(args.config) if args.config else load_sim_config()
+    cfg = load_drone_config(args.config) if args.config else load_sim_config()
     try:
         world = load_world_arg(args.world)
     except (ValueError, OSError) as exc:
