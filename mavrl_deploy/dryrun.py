@@ -320,7 +320,7 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
     start_yaw_enu_rad: the sim drone boots with this heading (0 = facing east); log_kind: the log's metadata kind.
     """
     from mavrl_deploy.flightlog import FlightLogWriter
-    from mavrl_deploy.mavlink_link import MavlinkLink
+    from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.sensors.sim import LockstepDepthSource
     from sim_bridge.lockstep import LockstepSim
 
@@ -371,7 +371,7 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
     sim.log, sim.pid and world.json to out_dir.
     """
     from mavrl_deploy.flightlog import FlightLogWriter
-    from mavrl_deploy.mavlink_link import MavlinkLink
+    from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.sensors.sim import SimCameraSource, telemetry_boot_offset
 
     goal = np.asarray(world.goal_enu_m if goal_enu_m is None else goal_enu_m, dtype=float)

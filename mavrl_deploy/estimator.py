@@ -160,7 +160,7 @@ class Estimator:
         self._att.clear()
 
     def update(self, tm) -> bool:
-        """Feed one `mavlink_link.Telemetry` snapshot; uses only samples newer than those already
+        """Feed one `Telemetry` snapshot; uses only samples newer than those already
         used. Returns True when it changed the estimate."""
         changed = False
         counter = int(getattr(tm, "reset_counter", -1))

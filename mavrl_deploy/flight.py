@@ -634,7 +634,7 @@ class FlightLoop:
         return max(float(z_enu_m), float(origin[2]) + self.cfg.safety.geofence_min_alt_m + FLOOR_MARGIN_M)
 
     def _do_arm(self, now: float) -> None:
-        from mavrl_deploy.mavlink_link import mavlink
+        from mavrl_deploy.mavlink.wire import mavlink
 
         neutral = RateThrustCommand(np.zeros(3), 0.0, now)
         sent = self.link.send_rate_thrust(neutral)
@@ -689,7 +689,7 @@ class FlightLoop:
         return math.atan2(dy, dx)
 
     def _do_land(self, now: float, tm) -> None:
-        from mavrl_deploy.mavlink_link import mavlink
+        from mavrl_deploy.mavlink.wire import mavlink
 
         if tm is not None and tm.mode.is_land:
             return          # the autopilot lands; our setpoints would only be ignored

@@ -18,7 +18,7 @@ Topics (Foxglove schemas where one exists, ours otherwise):
 | /reconstruction      | foxglove.RawImage mono8  | decoder reconstructions tiled side by side, recon_rate_hz |
 | /pose                | foxglove.PoseInFrame     | estimator pose, frame "enu"                            |
 | /pose/telemetry      | foxglove.PoseInFrame     | autopilot pose, frame "enu"                            |
-| /telemetry           | mavrl.Telemetry          | every field of mavlink_link.Telemetry                  |
+| /telemetry           | mavrl.Telemetry          | every field of mavlink.telemetry.Telemetry             |
 | /state               | mavrl.State              | estimator.StateEstimate                                |
 | /x_t                 | mavrl.Observation        | the policy's 7-number state (paper Eq. 4)              |
 | /action              | mavrl.PolicyAction       | heading-frame acceleration + yaw rate (+ raw tanh)     |
@@ -120,7 +120,7 @@ SCHEMAS: dict[str, dict] = {
                                                                              "w": _NUM}}}}}),
     "foxglove.Log": _obj("foxglove.Log", "A log message", {
         "timestamp": _TIME, "level": _INT, "message": _STR, "name": _STR, "file": _STR, "line": _INT}),
-    "mavrl.Telemetry": _obj("mavrl.Telemetry", "mavlink_link.Telemetry: autopilot state, ENU/FLU, flight clock", {
+    "mavrl.Telemetry": _obj("mavrl.Telemetry", "Telemetry: autopilot state, ENU/FLU, flight clock", {
         "t_s": _NUM, "recv_t_s": _NUM, "stamp_boot_s": _NUM, "pos_t_s": _NUM, "att_t_s": _NUM,
         "pos_enu_m": _vec(3), "vel_enu_m_s": _vec(3), "q_enu_flu": _vec(4), "rates_flu_rad_s": _vec(3),
         "yaw_enu_rad": _NUM, "armed": _BOOL, "mode": _STR, "custom_mode": _INT, "landed_state": _STR,
@@ -146,7 +146,7 @@ SCHEMAS: dict[str, dict] = {
         "t_s": _NUM, "from_phase": _STR, "to_phase": _STR, "code": _STR, "reason": _STR}),
     "mavrl.LoopTiming": _obj("mavrl.LoopTiming", "control-loop timing (ms)", {
         "t_s": _NUM, "tick_ms": _NUM, "overrun_ms": _NUM, "overruns": _INT}, extra=True),
-    "mavrl.LinkStats": {"title": "mavrl.LinkStats", "description": "mavlink_link.LinkStats counters",
+    "mavrl.LinkStats": {"title": "mavrl.LinkStats", "description": "LinkStats counters of the MAVLink link",
                         "type": "object"},
 }
 TOPICS: dict[str, str] = {
@@ -424,7 +424,7 @@ class FlightLogWriter:
 
     @_never_raises
     def log_telemetry(self, tm) -> bool:
-        """A mavlink_link.Telemetry snapshot (and its pose on /pose/telemetry)."""
+        """A Telemetry snapshot (and its pose on /pose/telemetry)."""
         self._put("/pose/telemetry", tm.t_s, lambda x: _pose(x.t_s, x.pos_enu_m, x.q_enu_flu), tm, 200)
         return self._put("/telemetry", tm.t_s, _telemetry, tm, 600)
 

@@ -107,7 +107,7 @@ class Directive:
 
 @dataclass(frozen=True)
 class SupervisorInputs:
-    """One tick's view. `telemetry` is a mavlink_link.Telemetry (or None before the first heartbeat);
+    """One tick's view. `telemetry` is a mavlink.telemetry.Telemetry (or None before the first heartbeat);
     `depth_t_s` the exposure stamp of the newest depth frame (flight clock); `command_error` says
     why the autopilot refused a mode or arming command the flight loop sent for Action.ARM."""
 

@@ -93,7 +93,7 @@ from mavrl_deploy.frames import (
     yaw_from_quat_enu_flu,
     yaw_ned_to_enu,
 )
-from mavrl_deploy.mavlink_signing import check_signature_strict
+from mavrl_deploy.mavlink.signing import check_signature_strict
 from sim_bridge.quadrotor import GRAVITY_M_S2, CrashReport, Quadrotor, newton_to_thrust_norm
 
 DEFAULT_LISTEN = ("127.0.0.1", 14580)

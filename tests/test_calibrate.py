@@ -24,7 +24,8 @@ from mavrl_deploy.clock import ManualClock
 from mavrl_deploy.config import SIM_CONFIG_PATH, load_config, load_sim_config
 from mavrl_deploy.flightlog import FlightLogWriter
 from mavrl_deploy.frames import quat_to_euler_zyx, rates_flu_to_frd
-from mavrl_deploy.mavlink_link import LandedState, Telemetry, decode_mode
+from mavrl_deploy.mavlink.modes import LandedState, decode_mode
+from mavrl_deploy.mavlink.telemetry import Telemetry
 from mavrl_deploy.records import RateThrustCommand
 from sim_bridge.quadrotor import Quadrotor
 
@@ -84,7 +85,7 @@ def fly_mavlink_lockstep_log(path: Path, duration_s: float = 16.0, excite: float
     import dataclasses
 
     from mavrl_deploy.dryrun import LockstepClock, free_udp_port
-    from mavrl_deploy.mavlink_link import MavlinkLink
+    from mavrl_deploy.mavlink.link import MavlinkLink
     from sim_bridge.lockstep import LockstepSim
 
     cfg = load_sim_config()

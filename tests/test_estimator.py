@@ -12,14 +12,15 @@ import pytest
 from mavrl_deploy import frames
 from mavrl_deploy.config import EstimatorConfig
 from mavrl_deploy.estimator import Estimator, EstimatorNotReady, integrate_attitude
-from mavrl_deploy.mavlink_link import UNKNOWN_MODE, LandedState, Telemetry
+from mavrl_deploy.mavlink.modes import UNKNOWN_MODE, LandedState
+from mavrl_deploy.mavlink.telemetry import Telemetry
 
 RATE_HZ = 50.0
 
 
 def telemetry(t_s: float, pos, vel, q=(1.0, 0.0, 0.0, 0.0), rates=(0.0, 0.0, 0.0), reset_counter: int = 0,
               att_t_s: float | None = None) -> Telemetry:
-    """A Telemetry snapshot as mavlink_link builds it, for hand-made sequences."""
+    """A Telemetry snapshot as the MAVLink parser builds it, for hand-made sequences."""
     att_t = t_s if att_t_s is None else att_t_s
     return Telemetry(t_s=t_s, recv_t_s=t_s, stamp_boot_s=t_s, pos_t_s=t_s, att_t_s=att_t,
                      pos_enu_m=np.asarray(pos, float), vel_enu_m_s=np.asarray(vel, float),

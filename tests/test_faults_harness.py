@@ -216,7 +216,7 @@ def fly_faulted(cfg, world, model_dir, tmp_path, inject=None, *, ahead_m: float 
     from mavrl_deploy.dryrun import LockstepClock, free_udp_port
     from mavrl_deploy.flight import FlightLoop
     from mavrl_deploy.flightlog import FlightLogWriter
-    from mavrl_deploy.mavlink_link import MavlinkLink
+    from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.sensors.sim import LockstepDepthSource
     from sim_bridge.lockstep import LockstepSim
 

@@ -26,7 +26,8 @@ from mavrl_deploy.clock import ManualClock
 from mavrl_deploy.config import LoggingConfig
 from mavrl_deploy.estimator import StateEstimate
 from mavrl_deploy.flightlog import SCHEMAS, TOPICS, FlightLogError, FlightLogReader, FlightLogWriter
-from mavrl_deploy.mavlink_link import LandedState, Telemetry, decode_mode
+from mavrl_deploy.mavlink.modes import LandedState, decode_mode
+from mavrl_deploy.mavlink.telemetry import Telemetry
 from mavrl_deploy.records import D435I_640X480, D435I_848X480, DepthFrame, PolicyAction, RateThrustCommand
 from mavrl_deploy.safety import Phase, SupervisorEvent
 

@@ -35,7 +35,10 @@ from mavrl_deploy.config import LoggingConfig, load_sim_config  # noqa: E402
 from mavrl_deploy.dryrun import free_udp_port as _free_udp_port  # below the ephemeral range
 from mavrl_deploy.estimator import StateEstimate  # noqa: E402
 from mavrl_deploy.flightlog import FlightLogError, FlightLogReader, FlightLogWriter  # noqa: E402
-from mavrl_deploy.mavlink_link import LandedState, MavlinkLink, Telemetry, decode_mode, mavlink  # noqa: E402
+from mavrl_deploy.mavlink.link import MavlinkLink  # noqa: E402
+from mavrl_deploy.mavlink.modes import LandedState, decode_mode  # noqa: E402
+from mavrl_deploy.mavlink.telemetry import Telemetry  # noqa: E402
+from mavrl_deploy.mavlink.wire import mavlink  # noqa: E402
 from mavrl_deploy.records import CameraIntrinsics, DepthFrame, RateThrustCommand  # noqa: E402
 from mavrl_deploy.safety import Phase, SupervisorEvent  # noqa: E402
 from sim_bridge.autopilot import MODE_LOITER, MODE_OFFBOARD, MODE_POSCTL, SimAutopilot, px4_custom_mode  # noqa: E402

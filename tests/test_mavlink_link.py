@@ -1,4 +1,4 @@
-"""mavlink_link.py: the real PX4 bytes of the fixture tlog, mode decoding, and a live link over real UDP
+"""mavrl_deploy/mavlink/: the real PX4 bytes of the fixture tlog, mode decoding, and a live link over real UDP
 sockets to a scripted pymavlink autopilot (modes, arming, ACK errors, setpoints, hostile input, signing)."""
 
 from __future__ import annotations
@@ -22,23 +22,14 @@ from mavrl_deploy import frames
 from mavrl_deploy.clock import MonotonicClock
 from mavrl_deploy.config import MavlinkConfig
 from mavrl_deploy.dryrun import free_udp_port as _free_udp_port  # below the ephemeral range
-from mavrl_deploy.mavlink_link import (
-    CommandRejected,
-    CommandTimeout,
-    FlightMode,
-    HeartbeatTimeout,
-    LandedState,
-    MavlinkLink,
-    Px4Dialect,
-    SigningKeyError,
-    TelemetryParser,
-    climb_rate_to_thrust_field,
-    decode_mode,
-    load_signing_key,
-    mavlink,
-    mavutil,
-    replay_tlog,
-)
+from mavrl_deploy.mavlink.dialects import Px4Dialect, climb_rate_to_thrust_field
+from mavrl_deploy.mavlink.errors import CommandRejected, CommandTimeout, HeartbeatTimeout, SigningKeyError
+from mavrl_deploy.mavlink.link import MavlinkLink
+from mavrl_deploy.mavlink.modes import FlightMode, LandedState, decode_mode
+from mavrl_deploy.mavlink.parser import TelemetryParser
+from mavrl_deploy.mavlink.signing import load_signing_key
+from mavrl_deploy.mavlink.tlog import replay_tlog
+from mavrl_deploy.mavlink.wire import mavlink, mavutil
 from mavrl_deploy.records import RateThrustCommand
 
 TLOG = PX4_TLOG

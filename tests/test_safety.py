@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 
 from mavrl_deploy import frames
 from mavrl_deploy.config import FlightConfig, SafetyConfig
-from mavrl_deploy.mavlink_link import LandedState, Telemetry, decode_mode
+from mavrl_deploy.mavlink.modes import LandedState, decode_mode
+from mavrl_deploy.mavlink.telemetry import Telemetry
 from mavrl_deploy.safety import (
     ALLOWED_TRANSITIONS,
     TERMINAL,

@@ -25,7 +25,9 @@ from pymavlink import mavutil  # noqa: E402
 from mavrl_deploy.clock import ManualClock, MonotonicClock  # noqa: E402
 from mavrl_deploy.config import load_sim_config  # noqa: E402
 from mavrl_deploy.dryrun import free_udp_port as _free_udp_port  # below the ephemeral range
-from mavrl_deploy.mavlink_link import HeartbeatTimeout, MavlinkLink, SigningKeyError, mavlink  # noqa: E402
+from mavrl_deploy.mavlink.errors import HeartbeatTimeout, SigningKeyError  # noqa: E402
+from mavrl_deploy.mavlink.link import MavlinkLink  # noqa: E402
+from mavrl_deploy.mavlink.wire import mavlink  # noqa: E402
 from mavrl_deploy.records import RateThrustCommand  # noqa: E402
 from sim_bridge.autopilot import MODE_LOITER, MODE_POSCTL, SimAutopilot, px4_custom_mode  # noqa: E402
 
@@ -362,7 +364,7 @@ def test_mavrl_sim_with_signing_key_answers_signed_commands_only(tmp_path):
 def test_one_forged_timestamp_packet_does_not_lock_the_daemon_link_out_of_its_autopilot(cfg, tmp_path):
     """pymavlink's stock check records a packet's timestamp before its HMAC: a single packet with the
     autopilot's ids, a huge timestamp and a junk signature would make every genuine packet look like a
-    replay. The link's strict check (mavrl_deploy/mavlink_signing.py) must keep accepting the autopilot."""
+    replay. The link's strict check (mavrl_deploy/mavlink/signing.py) must keep accepting the autopilot."""
     port = _free_udp_port()
     ap = SimAutopilot(cfg, clock=ManualClock(), listen=("127.0.0.1", 0), send_to=("127.0.0.1", port), signing_key=KEY)
     link = MavlinkLink(replace(cfg.mavlink, url=f"udpin:127.0.0.1:{port}", signing_key_file=str(_key_file(tmp_path))),

@@ -60,7 +60,8 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.flight import FlightLoop
     from mavrl_deploy.flightlog import FlightLogError, FlightLogWriter, default_log_path
     from mavrl_deploy.manifest import ManifestError
-    from mavrl_deploy.mavlink_link import MavlinkError, MavlinkLink
+    from mavrl_deploy.mavlink.errors import MavlinkError
+    from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.mpc import AccelMpc
     from mavrl_deploy.policy import OnnxPolicy
     from mavrl_deploy.safety import Phase

@@ -65,7 +65,8 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     signing_key = None
     if args.signing_key:
-        from mavrl_deploy.mavlink_link import SigningKeyError, load_signing_key
+        from mavrl_deploy.mavlink.errors import SigningKeyError
+        from mavrl_deploy.mavlink.signing import load_signing_key
 
         try:
             signing_key = load_signing_key(args.signing_key)

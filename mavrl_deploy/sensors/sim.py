@@ -3,7 +3,7 @@
 The sim camera stamps each frame with the sim autopilot's boot clock (the clock of MAVLink time_boot_ms,
 sim_bridge/camera_stream.py). The flight loop needs the flight clock, so `SimCameraSource` maps a stamp
 with the offset the telemetry already measured: Telemetry.t_s (flight clock) - Telemetry.stamp_boot_s
-(autopilot boot clock) of the newest kinematic sample, from mavlink_link's BootClockMap. Until the first
+(autopilot boot clock) of the newest kinematic sample, from the link's BootClockMap. Until the first
 telemetry sample the offset is unknown and `latest()` returns None (no frame can be aged yet).
 In lockstep (`sim_bridge.lockstep.LockstepSim`) the sim clock is the flight clock, so frames pass as they are.
 """

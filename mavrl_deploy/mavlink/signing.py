@@ -1,4 +1,5 @@
-"""MAVLink 2 signature checking that verifies the signature BEFORE it trusts the packet's timestamp.
+"""MAVLink 2 signing: the key file, and a signature check that verifies the signature BEFORE it
+trusts the packet's timestamp.
 
 pymavlink's stock `MAVLink.check_signature` records a packet's (link, system, component) timestamp
 before the HMAC comparison, so a single unsigned-but-well-formed packet with a forged huge timestamp
@@ -10,7 +11,11 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import stat
 import types
+from pathlib import Path
+
+from mavrl_deploy.mavlink.errors import SigningKeyError
 
 # A new (link, system, component) stream may start at most this far (10 us units = 60 s) before the
 # newest timestamp we know: older is a recorded session played back (MAVLink signing spec: 1 minute).
@@ -44,3 +49,32 @@ def install_strict_check(mav) -> None:
         return check_signature_strict(self.signing, msgbuf, srcSystem, srcComponent)
 
     mav.check_signature = types.MethodType(_check, mav)
+
+
+def load_signing_key(path: str | Path) -> bytes:
+    """Read a MAVLink 2 signing secret: 32 raw bytes, or 64 hex digits. The file must be a regular
+    file readable by its owner only (like an ssh key): group/other permissions are refused. The key
+    itself never appears in an error message or a log."""
+    path = Path(path)
+    try:
+        st = path.stat()
+    except OSError as exc:
+        raise SigningKeyError(f"{path}: cannot read the MAVLink signing key: {exc.strerror}") from exc
+    if not stat.S_ISREG(st.st_mode):
+        raise SigningKeyError(f"{path}: the MAVLink signing key must be a regular file")
+    if st.st_mode & 0o077:
+        raise SigningKeyError(f"{path}: the MAVLink signing key has mode {stat.S_IMODE(st.st_mode):04o}; "
+                              f"expected 0600 or stricter (run: chmod 600 {path})")
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise SigningKeyError(f"{path}: cannot read the MAVLink signing key: {exc.strerror}") from exc
+    if len(raw) == 32:
+        return raw
+    text = raw.strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    raise SigningKeyError(f"{path}: the MAVLink signing key is {len(raw)} bytes; expected 32 raw bytes or 64 hex digits")

@@ -1,0 +1,45 @@
+"""COMMAND_LONG in flight: resent by `poll()` and resolved from COMMAND_ACK."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from mavrl_deploy.mavlink.errors import CommandRejected, CommandTimeout, MavlinkError
+from mavrl_deploy.mavlink.wire import mavlink
+
+# How long a blocking command waits after a rejection for the STATUSTEXT that explains it.
+LATE_TEXT_S = 0.1
+# A command reported IN_PROGRESS is abandoned after this many command timeouts without news.
+IN_PROGRESS_TIMEOUTS = 10
+# MAV_CMD_COMPONENT_ARM_DISARM param2 magic that forces arming/disarming (MAVLink common.xml).
+FORCE_ARM_MAGIC = 21196.0
+
+
+@dataclass
+class PendingCommand:
+    """A COMMAND_LONG in flight; `poll()` resends it and resolves it from COMMAND_ACK."""
+
+    command: int
+    label: str                          # e.g. "MAV_CMD_DO_SET_MODE(OFFBOARD)"
+    params: tuple[float, ...]
+    first_sent_t_s: float
+    last_sent_t_s: float
+    attempts: int = 1
+    result: int | None = None           # MAV_RESULT once answered
+    text: str = ""                      # the autopilot's STATUSTEXT explaining a rejection, if any
+    timed_out: bool = False
+
+    @property
+    def done(self) -> bool:
+        return self.timed_out or (self.result is not None and self.result != mavlink.MAV_RESULT_IN_PROGRESS)
+
+    @property
+    def accepted(self) -> bool:
+        return self.result == mavlink.MAV_RESULT_ACCEPTED
+
+    def error(self) -> MavlinkError | None:
+        if self.timed_out:
+            return CommandTimeout(self.label, self.attempts, self.last_sent_t_s - self.first_sent_t_s)
+        if self.result is not None and self.result not in (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_IN_PROGRESS):
+            return CommandRejected(self.label, self.result, self.text)
+        return None

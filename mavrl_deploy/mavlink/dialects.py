@@ -1,0 +1,74 @@
+"""PX4 and ArduPilot behind one interface: mode encoding and the meaning of the thrust field."""
+
+from __future__ import annotations
+
+import math
+
+from mavrl_deploy.config import MavlinkConfig
+from mavrl_deploy.mavlink.errors import UnsupportedAutopilot
+from mavrl_deploy.mavlink.modes import ARDUCOPTER_MODE_BY_NAME, PX4_MODE_BY_NAME
+from mavrl_deploy.mavlink.wire import mavlink
+
+
+class Px4Dialect:
+    """PX4: OFFBOARD, DO_SET_MODE(1, main, sub), thrust is normalised thrust 0..1 (PX4_BEHAVIOUR.md)."""
+
+    name = "px4"
+    companion_mode = "OFFBOARD"
+    hold_mode = "AUTO.LOITER"
+    land_mode = "AUTO.LAND"
+
+    def mode_params(self, mode_name: str) -> tuple[float, float, float]:
+        if mode_name not in PX4_MODE_BY_NAME:
+            raise ValueError(f"PX4 has no mode {mode_name!r}; expected one of {', '.join(sorted(PX4_MODE_BY_NAME))}")
+        main, sub = PX4_MODE_BY_NAME[mode_name]
+        return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)
+
+    def thrust_field(self, thrust_norm: float, climb_rate_m_s: float | None) -> float:
+        return float(min(max(thrust_norm, 0.0), 1.0))
+
+
+class ArduPilotDialect:
+    """ArduCopter: GUIDED or GUIDED_NOGPS, DO_SET_MODE(1, number). SET_ATTITUDE_TARGET.thrust is a
+    climb rate (0.5 = hold, 1 = WPNAV_SPEED_UP up, 0 = WPNAV_SPEED_DN down) unless GUID_OPTIONS bit 3
+    makes it thrust (DESIGN.md §5; ArduCopter mode_guided)."""
+
+    name = "ardupilot"
+    hold_mode = "BRAKE"
+    land_mode = "LAND"
+
+    def __init__(self, cfg: MavlinkConfig) -> None:
+        self.companion_mode = cfg.ardupilot_mode
+        self.thrust_is_thrust = cfg.ardupilot_thrust == "thrust"
+        self.speed_up_m_s = cfg.ardupilot_speed_up_m_s
+        self.speed_down_m_s = cfg.ardupilot_speed_down_m_s
+
+    def mode_params(self, mode_name: str) -> tuple[float, float, float]:
+        if mode_name not in ARDUCOPTER_MODE_BY_NAME:
+            raise ValueError(f"ArduCopter has no mode {mode_name!r}; expected one of "
+                             f"{', '.join(sorted(ARDUCOPTER_MODE_BY_NAME))}")
+        return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(ARDUCOPTER_MODE_BY_NAME[mode_name]), 0.0
+
+    def thrust_field(self, thrust_norm: float, climb_rate_m_s: float | None) -> float:
+        if self.thrust_is_thrust:
+            return float(min(max(thrust_norm, 0.0), 1.0))
+        return climb_rate_to_thrust_field(climb_rate_m_s, self.speed_up_m_s, self.speed_down_m_s)
+
+
+def climb_rate_to_thrust_field(climb_rate_m_s: float | None, speed_up_m_s: float, speed_down_m_s: float) -> float:
+    """ArduCopter's climb-rate reading of SET_ATTITUDE_TARGET.thrust, inverted: 0.5 holds altitude,
+    0.5..1 climbs at up to speed_up, 0..0.5 descends at up to speed_down. None holds altitude."""
+    if climb_rate_m_s is None or not math.isfinite(climb_rate_m_s):
+        return 0.5
+    if climb_rate_m_s >= 0.0:
+        return float(min(0.5 + 0.5 * climb_rate_m_s / speed_up_m_s, 1.0))
+    return float(max(0.5 + 0.5 * climb_rate_m_s / speed_down_m_s, 0.0))
+
+
+def make_dialect(autopilot: str, cfg: MavlinkConfig) -> Px4Dialect | ArduPilotDialect:
+    if autopilot == "px4":
+        return Px4Dialect()
+    if autopilot == "ardupilot":
+        return ArduPilotDialect(cfg)
+    raise UnsupportedAutopilot(f"{cfg.url}: the heartbeat names autopilot {autopilot!r}; mavrl speaks PX4 and "
+                               f"ArduPilot (set [mavlink] autopilot = \"px4\" or \"ardupilot\" to force one)")

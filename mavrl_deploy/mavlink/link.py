@@ -1,0 +1,484 @@
+"""`MavlinkLink`: one MAVLink connection to one autopilot (pymavlink transport), owned by one thread.
+
+Contract for the flight loop:
+- `poll()` never blocks: it sends our heartbeat when due (1-2 Hz, MAV_TYPE_ONBOARD_CONTROLLER),
+  drains what the socket holds (at most `MAX_MESSAGES_PER_POLL`, so a flood cannot starve the loop),
+  resends unacknowledged commands and returns one `Telemetry` snapshot per message that changed it.
+  Call it every tick (>= 50 Hz). It raises nothing: malformed bytes, wrongly signed or unsigned
+  messages (when signing is on), messages from other system ids and read errors are counted in
+  `stats`.
+- `send_attitude_thrust()` / `send_rate_thrust()` / `send_position_target()` stream setpoints; PX4 needs them at >= 2 Hz
+  (COM_OF_LOSS_T = 1 s, PX4_BEHAVIOUR.md), ArduPilot within GUID_TIMEOUT (3 s). They never raise and
+  never transmit a non-finite number.
+- `set_mode()` / `arm()` / `disarm()` block until COMMAND_ACK (calling `on_wait` meanwhile, so the
+  caller keeps streaming setpoints) and raise `CommandRejected` / `CommandTimeout` naming the
+  command and the result; `send_command()` is the non-blocking form (a `PendingCommand`).
+
+PX4 (OFFBOARD) and ArduPilot (GUIDED / GUIDED_NOGPS) sit behind one interface; the dialect comes
+from the autopilot field of the first autopilot heartbeat unless `MavlinkConfig.autopilot` forces it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mavrl_deploy import frames
+from mavrl_deploy.clock import Clock
+from mavrl_deploy.config import MavlinkConfig
+from mavrl_deploy.mavlink.commands import FORCE_ARM_MAGIC, IN_PROGRESS_TIMEOUTS, LATE_TEXT_S, PendingCommand
+from mavrl_deploy.mavlink.dialects import ArduPilotDialect, Px4Dialect, make_dialect
+from mavrl_deploy.mavlink.errors import HeartbeatTimeout, MavlinkError
+from mavrl_deploy.mavlink.modes import FlightMode
+from mavrl_deploy.mavlink.parser import TelemetryParser
+from mavrl_deploy.mavlink.signing import install_strict_check, load_signing_key
+from mavrl_deploy.mavlink.telemetry import LinkStats, Telemetry
+from mavrl_deploy.mavlink.wire import mav_cmd_name, mavlink, mavutil
+from mavrl_deploy.records import RateThrustCommand
+
+# A flood of messages (or random bytes) must not hold the flight loop inside poll().
+MAX_MESSAGES_PER_POLL = 2000
+# Streams PX4's companion link sends that Telemetry does not read (HIGHRES_IMU ~45 Hz, PX4_BEHAVIOUR.md; ALTITUDE and
+# ATTITUDE_TARGET, 10 Hz from mavrl sim): each costs the loop a full pymavlink decode. Not GLOBAL_POSITION_INT or VFR_HUD, which a
+# ground station sharing a router's endpoint would miss on its map and HUD.
+UNREAD_STREAMS = (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ALTITUDE,
+                  mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET)
+# Snapshots held for the caller while a blocking call polls (about 2 s of PX4's streams).
+MAX_CARRIED_SNAPSHOTS = 500
+# The autopilot's clock may run slower than ours by at most this much (s per s): PX4 SITL in the
+
+
+@dataclass(frozen=True)
+class AutopilotInfo:
+    """Who answered: from the autopilot's heartbeat."""
+
+    system: int
+    component: int
+    autopilot: str                      # "px4" / "ardupilot"
+    vehicle_type: int                   # MAV_TYPE (2 = quadrotor)
+
+
+class MavlinkLink:
+    """One MAVLink connection to one autopilot (see the module docstring for the contract)."""
+
+    def __init__(self, cfg: MavlinkConfig, clock: Clock, connection=None) -> None:
+        """Open `cfg.url` (udpin:/udpout:/tcp:/serial device) unless an open pymavlink `connection`
+        is given. Signing is set up at once when `cfg.signing_key_file` is set."""
+        self.cfg = cfg
+        self._clock = clock
+        if connection is None:
+            try:
+                connection = mavutil.mavlink_connection(
+                    cfg.url, baud=cfg.baud, source_system=cfg.source_system, source_component=cfg.source_component,
+                    autoreconnect=True, robust_parsing=True)
+            except Exception as exc:   # pymavlink raises OSError, SerialException, ValueError
+                raise MavlinkError(f"{cfg.url}: cannot open the MAVLink connection: {exc}") from exc
+        self._conn = connection
+        self._conn.mav.robust_parsing = True
+        # UDP: every datagram holds whole messages, so a partial message never continues in the next
+        # one. pymavlink parses UDP as a byte stream; a garbage datagram whose length byte promises
+        # more would then swallow the autopilot's next datagrams. We parse datagram by datagram.
+        self._udp = isinstance(connection, mavutil.mavudp) and all(
+            hasattr(connection.mav, a) for a in ("buf", "buf_index", "expected_length", "have_prefix_error"))
+        self.stats = LinkStats()
+        self._parser = TelemetryParser(cfg.target_system, cfg.target_component, cfg.autopilot, self.stats)
+        self._parser.set_our_ids(cfg.source_system, cfg.source_component)
+        self._t0 = clock.now()
+        self._next_heartbeat = -math.inf
+        self._pending: list[PendingCommand] = []
+        self._carry: list[Telemetry] = []
+        self._silence_wanted = False            # request_telemetry_streams ran with cfg.silence_streams
+        self._silenced: set[int] = set()        # message ids we turned off (restore_streams turns them back on)
+        self._dialect: Px4Dialect | ArduPilotDialect | None = None
+        self.signing = False
+        if cfg.signing_key_file:
+            self.setup_signing(cfg.signing_key_file)
+
+    def __repr__(self) -> str:          # never shows the signing key
+        return f"MavlinkLink({self.cfg.url!r}, autopilot={self._parser.autopilot!r}, signing={self.signing})"
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+
+    def setup_signing(self, key_file: str | Path) -> None:
+        """Sign everything we send and reject unsigned or wrongly signed incoming messages."""
+        key = load_signing_key(key_file)
+        self._conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=None)
+        # pymavlink's own check trusts the timestamp before the HMAC: one forged packet would lock us out.
+        install_strict_check(self._conn.mav)
+        self.signing = True
+
+    def close(self) -> None:
+        try:
+            self.restore_streams()
+        except Exception:  # a dead link cannot be told anything; the autopilot's reboot restores them
+            pass
+        try:
+            self._conn.close()
+        except Exception:  # closing a dead serial port may raise; nothing to do about it
+            pass
+
+    def __enter__(self) -> MavlinkLink:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- state -------------------------------------------------------------------------------------
+
+    @property
+    def telemetry(self) -> Telemetry | None:
+        """The latest snapshot, or None before the autopilot's first heartbeat."""
+        return self._parser.snapshot() if self._parser.have_heartbeat else None
+
+    @property
+    def mode(self) -> FlightMode:
+        return self._parser.mode
+
+    @property
+    def dialect(self) -> Px4Dialect | ArduPilotDialect:
+        """The autopilot's dialect; raises MavlinkError before its heartbeat (or UnsupportedAutopilot)."""
+        if self._dialect is None:
+            if not self._parser.have_heartbeat and self._parser.forced_autopilot is None:
+                raise MavlinkError(f"{self.cfg.url}: no autopilot heartbeat yet; call wait_heartbeat() first")
+            self._dialect = make_dialect(self._parser.autopilot, self.cfg)
+        return self._dialect
+
+    @property
+    def statustexts(self) -> list[tuple[float, int, str]]:
+        """Recent STATUSTEXTs from the autopilot: (receipt time, severity, text)."""
+        return [(t, severity, text.strip()) for t, severity, text in self._parser.statustexts]
+
+    # -- receive -----------------------------------------------------------------------------------
+
+    def fileno(self) -> int | None:
+        """The descriptor the autopilot's bytes arrive on (UDP socket, serial port, TCP), to wait on; None for a
+        transport without one (a tlog file)."""
+        port = getattr(self._conn, "port", None)
+        try:
+            return int(port.fileno()) if port is not None and hasattr(port, "fileno") else None
+        except (OSError, ValueError, AttributeError):
+            return None
+
+    def poll(self, max_messages: int = MAX_MESSAGES_PER_POLL) -> list[Telemetry]:
+        """Heartbeat if due, drain the socket (up to max_messages), resend/resolve commands; never blocks, never
+        raises."""
+        now = self._clock.now()
+        if now >= self._next_heartbeat:
+            self._send_heartbeat()
+            self._next_heartbeat = now + 1.0 / self.cfg.heartbeat_hz
+        out, self._carry = self._carry, []      # snapshots a blocking wait() polled on the caller's behalf
+        for _ in range(min(max_messages, MAX_MESSAGES_PER_POLL)):
+            try:
+                msg = self._recv_datagram_bounded() if self._udp else self._conn.recv_msg()
+            except Exception:  # transport errors (serial unplugged, socket closed): count, retry next poll
+                self.stats.read_errors += 1
+                break
+            if msg is None:
+                break
+            try:
+                changed = self._parser.handle(msg, self._clock.now())
+            except Exception:  # a message whose fields break our decoding is malformed input, not a crash
+                self.stats.bad_data += 1
+                continue
+            if changed:
+                out.append(self._parser.snapshot())
+        self._resolve_commands(self._clock.now())
+        self._silence_attitude()
+        return out
+
+    def wait_heartbeat(self, timeout_s: float | None = None) -> AutopilotInfo:
+        """Poll until the autopilot's heartbeat arrives (sending ours meanwhile); choose the dialect."""
+        timeout_s = self.cfg.heartbeat_timeout_s if timeout_s is None else timeout_s
+        deadline = self._clock.now() + timeout_s
+        while not self._parser.have_heartbeat:
+            self._keep(self.poll())
+            if self._parser.have_heartbeat:
+                break
+            now = self._clock.now()
+            if now >= deadline:
+                st = self.stats
+                heard = (f"heard {st.messages} message(s), {st.foreign_system} from other system ids "
+                         f"{sorted(st.foreign_system_ids)}, {st.bad_data} malformed, {st.signature_rejected} "
+                         f"rejected by signing")
+                raise HeartbeatTimeout(f"{self.cfg.url}: no heartbeat from autopilot system {self.cfg.target_system} "
+                                       f"within {timeout_s:.1f} s ({heard})")
+            self._clock.sleep_until(now + 0.005)
+        dialect = self.dialect
+        return AutopilotInfo(self.cfg.target_system, self._parser.autopilot_component or 0, dialect.name,
+                             int(self._parser.vehicle_type or 0))
+
+    # -- commands ----------------------------------------------------------------------------------
+
+    def send_command(self, command: int, params: tuple[float, ...] = (), label: str = "") -> PendingCommand:
+        """Send COMMAND_LONG (up to 7 params) and return its PendingCommand; poll() resolves it."""
+        p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
+        now = self._clock.now()
+        pending = PendingCommand(command, label or mav_cmd_name(command), p, now, now)
+        self._send_command_long(pending, confirmation=0)
+        self._pending.append(pending)
+        return pending
+
+    def wait(self, pending: PendingCommand, on_wait: Callable[[], None] | None = None) -> PendingCommand:
+        """Block (polling) until `pending` is answered; raise CommandRejected / CommandTimeout."""
+        # A hard bound even if the autopilot keeps answering IN_PROGRESS.
+        deadline = self._clock.now() + (self.cfg.command_retries + 1 + IN_PROGRESS_TIMEOUTS) * self.cfg.command_timeout_s
+        while not pending.done:
+            self._keep(self.poll())
+            if pending.done:
+                break
+            if self._clock.now() > deadline:
+                pending.timed_out = True
+                break
+            if on_wait is not None:
+                on_wait()
+            self._clock.sleep_until(self._clock.now() + 0.005)
+        if pending.result is not None and not pending.accepted and not pending.text:
+            # PX4 sends the STATUSTEXT that explains a rejection just after the COMMAND_ACK (fixture).
+            until = self._clock.now() + LATE_TEXT_S
+            while not pending.text and self._clock.now() < until:
+                self._keep(self.poll())
+                pending.text = self._recent_text(pending.first_sent_t_s)
+                self._clock.sleep_until(self._clock.now() + 0.005)
+        err = pending.error()
+        if err is not None:
+            raise err
+        return pending
+
+    def set_mode(self, mode_name: str, on_wait: Callable[[], None] | None = None) -> PendingCommand:
+        """DO_SET_MODE in this autopilot's encoding; blocks until accepted (raises otherwise).
+        PX4 refuses OFFBOARD in the air unless setpoints are streaming: pass on_wait to stream them."""
+        params = self.dialect.mode_params(mode_name)
+        return self.wait(self.send_command(mavlink.MAV_CMD_DO_SET_MODE, params,
+                                           f"MAV_CMD_DO_SET_MODE({mode_name})"), on_wait)
+
+    def set_companion_mode(self, on_wait: Callable[[], None] | None = None) -> PendingCommand:
+        """OFFBOARD (PX4) or GUIDED / GUIDED_NOGPS (ArduPilot)."""
+        return self.set_mode(self.dialect.companion_mode, on_wait)
+
+    def land(self, on_wait: Callable[[], None] | None = None) -> PendingCommand:
+        """Hand the vehicle to the autopilot's own landing mode (AUTO.LAND / LAND)."""
+        return self.set_mode(self.dialect.land_mode, on_wait)
+
+    def arm(self, force: bool = False, on_wait: Callable[[], None] | None = None) -> PendingCommand:
+        params = (1.0, FORCE_ARM_MAGIC if force else 0.0)
+        return self.wait(self.send_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, params,
+                                           "MAV_CMD_COMPONENT_ARM_DISARM(arm)"), on_wait)
+
+    def disarm(self, force: bool = False, on_wait: Callable[[], None] | None = None) -> PendingCommand:
+        params = (0.0, FORCE_ARM_MAGIC if force else 0.0)
+        return self.wait(self.send_command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, params,
+                                           "MAV_CMD_COMPONENT_ARM_DISARM(disarm)"), on_wait)
+
+    def request_message_interval(self, message_id: int, rate_hz: float) -> PendingCommand:
+        """MAV_CMD_SET_MESSAGE_INTERVAL (non-blocking); rate_hz <= 0 stops the stream."""
+        interval_us = 1e6 / rate_hz if rate_hz > 0 else -1.0
+        return self.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (float(message_id), interval_us),
+                                 f"MAV_CMD_SET_MESSAGE_INTERVAL({message_id} at {rate_hz:g} Hz)")
+
+    def request_message(self, message_id: int) -> PendingCommand:
+        """MAV_CMD_REQUEST_MESSAGE (non-blocking), e.g. HOME_POSITION (242) once at start."""
+        return self.send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, (float(message_id),),
+                                 f"MAV_CMD_REQUEST_MESSAGE({message_id})")
+
+    def request_telemetry_streams(self, kinematic_hz: float = 50.0) -> list[PendingCommand]:
+        """Ask for what Telemetry needs at useful rates (non-blocking; PX4 and ArduPilot ACK these), and with
+        cfg.silence_streams turn off what it does not read (ATTITUDE later: see _silence_attitude)."""
+        pending = [self.request_message_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, kinematic_hz),
+                   self.request_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, kinematic_hz),
+                   self.request_message_interval(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
+                   self.request_message_interval(mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2.0),
+                   self.request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)]
+        if self.cfg.silence_streams:
+            self._silence_wanted = True
+            pending += [self._silence(msg_id) for msg_id in UNREAD_STREAMS]
+        return pending
+
+    def _silence(self, msg_id: int) -> PendingCommand:
+        self._silenced.add(msg_id)
+        return self.request_message_interval(msg_id, 0.0)
+
+    def _silence_attitude(self) -> None:
+        """ATTITUDE (~90 Hz on PX4's companion link, one message a tick) once ATTITUDE_QUATERNION, which carries the
+        same attitude exactly and the same rates, is seen: an autopilot that never sends the quaternion keeps it."""
+        if (self._silence_wanted and self._parser.have_quaternion
+                and mavlink.MAVLINK_MSG_ID_ATTITUDE not in self._silenced):
+            self._silence(mavlink.MAVLINK_MSG_ID_ATTITUDE)
+
+    def restore_streams(self) -> None:
+        """Give the streams request_telemetry_streams turned off their default rates back (SET_MESSAGE_INTERVAL 0,
+        sent once, unacknowledged: the link is closing); close() calls it."""
+        for msg_id in sorted(self._silenced):
+            self._send(lambda m=msg_id: self._conn.mav.command_long_send(
+                self.cfg.target_system, self.cfg.target_component, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                float(m), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        self._silenced.clear()
+
+    # -- setpoints ---------------------------------------------------------------------------------
+
+    def send_rate_thrust(self, cmd: RateThrustCommand, climb_rate_m_s: float | None = None) -> bool:
+        """SET_ATTITUDE_TARGET, type_mask 128 (ignore attitude): FRD body rates + thrust.
+
+        On ArduPilot in climb-rate mode the thrust field carries `climb_rate_m_s` (the vertical
+        velocity the caller wants, ENU up +); None holds altitude. Returns False (and sends nothing)
+        for a non-finite command."""
+        rates = np.asarray(cmd.rates_frd_rad_s, dtype=float)
+        if rates.shape != (3,) or not np.all(np.isfinite(rates)) or not math.isfinite(cmd.thrust_norm):
+            self.stats.nonfinite_setpoints += 1
+            return False
+        thrust = self.dialect.thrust_field(cmd.thrust_norm, climb_rate_m_s)
+        return self._send(lambda: self._conn.mav.set_attitude_target_send(
+            self._time_boot_ms(), self.cfg.target_system, self.cfg.target_component,
+            mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0],
+            float(rates[0]), float(rates[1]), float(rates[2]), thrust))
+
+    def send_attitude_thrust(self, q_enu_flu: np.ndarray, thrust_norm: float,
+                             climb_rate_m_s: float | None = None) -> bool:
+        """SET_ATTITUDE_TARGET, type_mask 7 (ignore the body rates): an attitude target (body FLU -> world
+        ENU, sent as FRD -> NED) + thrust, with `climb_rate_m_s` as in send_rate_thrust(). Returns False (and
+        sends nothing) for a non-finite or non-unit quaternion or a non-finite thrust."""
+        q = np.asarray(q_enu_flu, dtype=float)
+        if (q.shape != (4,) or not np.all(np.isfinite(q)) or abs(float(np.linalg.norm(q)) - 1.0) > 1e-3
+                or not math.isfinite(thrust_norm)):
+            self.stats.nonfinite_setpoints += 1
+            return False
+        q_ned_frd = frames.quat_flu_enu_to_frd_ned(q)
+        thrust = self.dialect.thrust_field(thrust_norm, climb_rate_m_s)
+        m = mavlink
+        mask = (m.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE | m.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+                | m.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
+        return self._send(lambda: self._conn.mav.set_attitude_target_send(
+            self._time_boot_ms(), self.cfg.target_system, self.cfg.target_component, mask,
+            [float(x) for x in q_ned_frd], 0.0, 0.0, 0.0, thrust))
+
+    def send_position_target(self, pos_enu_m=None, vel_enu_m_s=None, accel_enu_m_s2=None,
+                             yaw_enu_rad: float | None = None, yaw_rate_enu_rad_s: float | None = None) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) from ENU values; what is None is
+        ignored via type_mask. Returns False (nothing sent) if a given value is not finite."""
+        m = mavlink
+        mask = 0
+        fields = []
+        for value, ignore in ((pos_enu_m, m.POSITION_TARGET_TYPEMASK_X_IGNORE | m.POSITION_TARGET_TYPEMASK_Y_IGNORE
+                               | m.POSITION_TARGET_TYPEMASK_Z_IGNORE),
+                              (vel_enu_m_s, m.POSITION_TARGET_TYPEMASK_VX_IGNORE | m.POSITION_TARGET_TYPEMASK_VY_IGNORE
+                               | m.POSITION_TARGET_TYPEMASK_VZ_IGNORE),
+                              (accel_enu_m_s2, m.POSITION_TARGET_TYPEMASK_AX_IGNORE | m.POSITION_TARGET_TYPEMASK_AY_IGNORE
+                               | m.POSITION_TARGET_TYPEMASK_AZ_IGNORE)):
+            if value is None:
+                mask |= ignore
+                fields.extend([0.0, 0.0, 0.0])
+                continue
+            v = np.asarray(value, dtype=float)
+            if v.shape != (3,) or not np.all(np.isfinite(v)):
+                self.stats.nonfinite_setpoints += 1
+                return False
+            fields.extend(float(x) for x in frames.enu_to_ned(v))
+        if yaw_enu_rad is None:
+            mask |= m.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+            yaw = 0.0
+        elif math.isfinite(yaw_enu_rad):
+            yaw = frames.yaw_enu_to_ned(yaw_enu_rad)
+        else:
+            self.stats.nonfinite_setpoints += 1
+            return False
+        if yaw_rate_enu_rad_s is None:
+            mask |= m.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+            yaw_rate = 0.0
+        elif math.isfinite(yaw_rate_enu_rad_s):
+            yaw_rate = float(frames.enu_to_ned(np.array([0.0, 0.0, yaw_rate_enu_rad_s]))[2])  # CCW up -> CW down
+        else:
+            self.stats.nonfinite_setpoints += 1
+            return False
+        return self._send(lambda: self._conn.mav.set_position_target_local_ned_send(
+            self._time_boot_ms(), self.cfg.target_system, self.cfg.target_component, m.MAV_FRAME_LOCAL_NED, mask,
+            *fields, yaw, yaw_rate))
+
+    # -- internals ---------------------------------------------------------------------------------
+
+    def _recv_datagram_bounded(self):
+        """recv_msg() for UDP with the parser reset at each datagram boundary (see __init__).
+        Returns the next message, or None once the socket is empty."""
+        mav = self._conn.mav
+        while True:
+            if mav.buf_len() > 0:
+                msg = mav.parse_char(b"")       # the next whole message left in the current datagram
+                if msg is not None:
+                    self._conn.post_message(msg)
+                    return msg
+                self.stats.bad_data += 1        # a truncated message: count it and drop it
+                self.stats.bad_bytes += mav.buf_len()
+                mav.buf = bytearray()
+                mav.buf_index = 0
+                mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+                mav.have_prefix_error = False
+            data = self._conn.recv()
+            if not data:
+                return None
+            msg = mav.parse_char(data)
+            if msg is not None:
+                self._conn.post_message(msg)
+                return msg
+
+    def _keep(self, snapshots: list[Telemetry]) -> None:
+        """Hold what a blocking call polled, so the caller's next poll() still gets it (bounded)."""
+        self._carry.extend(snapshots)
+        if len(self._carry) > MAX_CARRIED_SNAPSHOTS:
+            del self._carry[:len(self._carry) - MAX_CARRIED_SNAPSHOTS]
+
+    def _time_boot_ms(self) -> int:
+        return int((self._clock.now() - self._t0) * 1000.0) & 0xFFFFFFFF
+
+    def _send(self, fn: Callable[[], None]) -> bool:
+        try:
+            fn()
+        except Exception:  # serial write errors: count; the supervisor sees the consequence
+            self.stats.send_errors += 1
+            return False
+        self.stats.sent += 1
+        return True
+
+    def _send_heartbeat(self) -> None:
+        self._send(lambda: self._conn.mav.heartbeat_send(
+            mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE))
+
+    def _send_command_long(self, pending: PendingCommand, confirmation: int) -> None:
+        self._send(lambda: self._conn.mav.command_long_send(
+            self.cfg.target_system, self.cfg.target_component, pending.command, confirmation, *pending.params))
+
+    def _resolve_commands(self, now: float) -> None:
+        acks = self._parser.acks
+        while acks:
+            _, ack = acks.popleft()
+            # COMMAND_ACK carries no sequence number: several in flight with one command id (a batch of
+            # SET_MESSAGE_INTERVAL) are answered in order, so the oldest one takes the ACK.
+            for pending in self._pending:
+                if pending.command == ack.command and not pending.done:
+                    pending.result = int(ack.result)
+                    if ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                        pending.last_sent_t_s = now   # the autopilot is working on it: restart the wait
+                    elif ack.result != mavlink.MAV_RESULT_ACCEPTED:
+                        pending.text = self._recent_text(pending.first_sent_t_s)
+                    break
+        for pending in self._pending:
+            if pending.done or now - pending.last_sent_t_s < self.cfg.command_timeout_s:
+                continue
+            if pending.result == mavlink.MAV_RESULT_IN_PROGRESS:
+                # Long-running commands report progress; give up only after a long silence.
+                if now - pending.last_sent_t_s > IN_PROGRESS_TIMEOUTS * self.cfg.command_timeout_s:
+                    pending.timed_out = True
+                continue
+            if pending.attempts > self.cfg.command_retries:
+                pending.timed_out = True
+                continue
+            # MAVLink command protocol: a resend increments `confirmation`.
+            self._send_command_long(pending, confirmation=pending.attempts)
+            pending.attempts += 1
+            pending.last_sent_t_s = now
+        self._pending = [c for c in self._pending if not c.done]
+
+    def _recent_text(self, since_t_s: float) -> str:
+        texts = [text for t, severity, text in self._parser.statustexts if t >= since_t_s - 0.5 and severity <= 4]
+        return texts[-1].strip() if texts else ""
