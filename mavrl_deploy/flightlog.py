@@ -847,6 +847,13 @@ class FlightLogReader:
                 else:
                     yield pos, record
             elif opcode == _OP_FOOTER:
+                # The footer is followed by the closing magic and nothing else (MCAP spec, "File Structure").
+                tail = bytes(mm[end:size])
+                if tail != MCAP_MAGIC:
+                    what = ("the closing MCAP magic is missing" if not tail.startswith(MCAP_MAGIC) else
+                            f"{len(tail) - len(MCAP_MAGIC)} byte(s) of trailing data follow the closing magic")
+                    self.problems.append(LogProblem(end, "corrupt", f"after the footer {what}: not the file the "
+                                                    "writer finished (appended to or damaged)"))
                 self.complete = not self.problems
                 return
             pos = end

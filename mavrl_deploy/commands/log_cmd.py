@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
+import tempfile
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -64,26 +67,97 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _output_problem(flag: str, out: str, log: str) -> str | None:
+    """Why `out` cannot be written by export (None if it can): never the log itself, and its folder must exist."""
+    from pathlib import Path
+
+    path = Path(out)
+    try:
+        same = path.exists() and os.path.samefile(path, log)
+    except OSError:
+        same = False
+    if same or path.resolve() == Path(log).resolve():
+        return f"{flag} {out} is the flight log being read; choose another file"
+    if path.is_dir():
+        return f"{flag} {out} is a folder; give a file name"
+    if not path.parent.is_dir():
+        return f"{flag} {out}: the folder {path.parent} does not exist"
+    return None
+
+
+def _replace_atomically(final: str, write) -> None:
+    """write(binary file) into a temporary file beside `final`, then rename it over `final`: a failed or
+    interrupted export leaves any previous file as it was."""
+    from pathlib import Path
+
+    target = Path(final)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".part")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644 & ~_umask())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _export(args: argparse.Namespace) -> int:
+    outputs = [("--out", args.out)] if args.out != "-" else []
+    outputs += [("--depth-npz", args.depth_npz)] if args.depth_npz else []
+    for flag, out in outputs:
+        problem = _output_problem(flag, out, args.file)
+        if problem:
+            print(f"mavrl log export: {problem}", file=sys.stderr)
+            return 1
+    if len(outputs) == 2 and os.path.abspath(args.out) == os.path.abspath(args.depth_npz):
+        print(f"mavrl log export: --out and --depth-npz are the same file {args.out}", file=sys.stderr)
+        return 1
     reader = _open(args.file)
     if reader is None:
         return 1
     import numpy as np
 
     with reader:
+        present = reader.summary().topics
         topics = args.topic
         if topics is None:
-            topics = [t for t in reader.summary().topics if t not in _IMAGE_TOPICS]
-        out = sys.stdout if args.out == "-" else open(args.out, "w", encoding="utf-8")  # noqa: SIM115
+            topics = [t for t in present if t not in _IMAGE_TOPICS]
+        else:
+            absent = [t for t in topics if t not in present]
+            if absent:
+                print(f"mavrl log export: {args.file}: no topic " + ", ".join(repr(t) for t in absent)
+                      + " in this log; it has " + (", ".join(sorted(present)) or "no messages"), file=sys.stderr)
+                return 1
         n = 0
-        try:
+
+        def write_lines(f) -> None:
+            nonlocal n
             for m in reader.messages(topics):
-                out.write(json.dumps({"topic": m.topic, "log_time_s": m.log_time_s, "publish_time_s": m.publish_time_s,
-                                      "payload": m.payload}) + "\n")
+                f.write((json.dumps({"topic": m.topic, "log_time_s": m.log_time_s, "publish_time_s": m.publish_time_s,
+                                     "payload": m.payload}) + "\n").encode("utf-8"))
                 n += 1
-        finally:
-            if out is not sys.stdout:
-                out.close()
+
+        try:
+            if args.out == "-":
+                write_lines(sys.stdout.buffer)
+                sys.stdout.flush()
+            else:
+                _replace_atomically(args.out, write_lines)
+        except BrokenPipeError:
+            raise                   # stdout's reader went away: cli.main ends quietly
+        except OSError as exc:
+            print(f"mavrl log export: --out {args.out}: {exc.strerror or exc}", file=sys.stderr)
+            return 1
         problems = list(reader.problems)
         if args.depth_npz:
             frames = list(reader.depth_frames())
@@ -96,9 +170,14 @@ def _export(args: argparse.Namespace) -> int:
                 first = frames[0].depth_mm.shape
                 frames = [f for f in frames if f.depth_mm.shape == first]
                 k = frames[0].intrinsics
-                np.savez_compressed(args.depth_npz, depth_mm=np.stack([f.depth_mm for f in frames]),
-                                    stamp_s=np.array([f.stamp_s for f in frames]), seq=np.array([f.seq for f in frames]),
-                                    intrinsics=np.array([k.width_px, k.height_px, k.fx_px, k.fy_px, k.cx_px, k.cy_px]))
+                arrays = {"depth_mm": np.stack([f.depth_mm for f in frames]),
+                          "stamp_s": np.array([f.stamp_s for f in frames]), "seq": np.array([f.seq for f in frames]),
+                          "intrinsics": np.array([k.width_px, k.height_px, k.fx_px, k.fy_px, k.cx_px, k.cy_px])}
+                try:
+                    _replace_atomically(args.depth_npz, lambda f: np.savez_compressed(f, **arrays))
+                except OSError as exc:
+                    print(f"mavrl log export: --depth-npz {args.depth_npz}: {exc.strerror or exc}", file=sys.stderr)
+                    return 1
             print(f"mavrl log: {len(frames)} depth frame(s) -> {args.depth_npz}", file=sys.stderr)
     print(f"mavrl log: {n} message(s) from {len(topics)} topic(s)", file=sys.stderr)
     for problem in problems:
