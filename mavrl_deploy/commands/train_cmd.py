@@ -5,18 +5,20 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-_STAGE_OF = {"ppo-free": "ppo_free", "collect": "collect", "vae": "vae", "memory": "memory", "ppo": "ppo"}
+_STAGE_OF = {"ppo-free": "ppo_free", "collect": "collect", "vae": "vae", "memory": "memory", "imitation": "imitation",
+             "ppo": "ppo"}
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the VAE, memory LSTM and PPO policy (paper stages 1-5), evaluate, publish",
                        description="The MAVRL training pipeline in the kinematic simulator. Every stage logs to "
                                    "RUN_DIR/train.log, checkpoints, and continues with --resume.")
-    s = p.add_subparsers(dest="train_cmd", required=True, metavar="{ppo-free,collect,vae,memory,ppo,all,evaluate,publish}")
+    s = p.add_subparsers(dest="train_cmd", required=True, metavar="{ppo-free,collect,vae,memory,imitation,ppo,all,evaluate,publish}")
     helps = {"ppo-free": "stage 1: PPO with random frozen VAE/LSTM on obstacle-free maps",
              "collect": "stage 2: depth sequences flown by the stage-1 policy",
              "vae": "stage 3: train the VAE (Eq. 1) on the collected images",
              "memory": "stage 4: train the LSTM (Eq. 2) with the VAE frozen; prints Table II",
+             "imitation": "stage 5a (--preset imitation): DAgger from a privileged map-aware expert before PPO",
              "ppo": "stage 5: retrain PPO with VAE+LSTM frozen over varying complexity",
              "all": "stages 1-5 in order (finished ones skipped), then evaluate"}
     for name, text in helps.items():
@@ -62,7 +64,12 @@ def _guarded(handler):  # noqa: ANN001, ANN202 - wraps a subcommand handler
 
 def _common(c: argparse.ArgumentParser) -> None:
     c.add_argument("--run-dir", type=Path, default=Path("runs/default"), help="run directory (default runs/default)")
-    c.add_argument("--preset", default="default", choices=("default", "tiny"), help="budget preset for a new run")
+    c.add_argument("--preset", default="default", choices=("default", "paper", "imitation", "tiny", "tiny-imitation"),
+                   help="recipe and budget for a new run: default = paper (the published stages 1-5); imitation = "
+                        "our recipe (DAgger warm start, denser maps, room for speed); tiny* = CI-sized")
+    c.add_argument("--encoders-from", type=Path, metavar="CHECKPOINT",
+                   help="a new run only: take the VAE and LSTM from this checkpoint (e.g. models/default/torch) and "
+                        "mark stages 1-4 done, so the run trains only the policy")
     c.add_argument("--resume", action="store_true", help="continue the run in RUN_DIR (required when it exists)")
     c.add_argument("--free-steps", type=int, help="stage-1 total env steps (overrides the preset / saved config)")
     c.add_argument("--ppo-steps", type=int, help="stage-5 total env steps (e.g. 8000000 to extend a run)")
@@ -135,7 +142,14 @@ def _run_stage(args: argparse.Namespace) -> int:
     ov, top = _overrides(args)
     # `all` always resumes its own stages; a stage command needs --resume to touch an existing run.
     resume = args.resume
+    new_run = not (args.run_dir / "train_config.json").is_file()
     cfg = load_or_init_config(args.run_dir, args.preset, resume, ov)
+    if args.encoders_from is not None:
+        if not new_run:
+            raise ValueError(f"--encoders-from: {args.run_dir} is an existing run; seed the encoders into a new one")
+        from mavrl_deploy.learning.pipeline import seed_encoders
+
+        seed_encoders(args.run_dir, args.encoders_from)
     if top:
         cfg = dataclasses.replace(cfg, **top)
         write_json(args.run_dir / "train_config.json", to_dict(cfg))

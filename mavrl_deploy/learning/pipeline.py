@@ -17,9 +17,10 @@ from typing import Any
 from mavrl_deploy.learning.runio import LOG, read_json, setup_logging, stage_done, write_json
 from mavrl_deploy.learning.train_config import PRESETS, TrainConfig, from_dict, to_dict
 
-STAGES = ("ppo_free", "collect", "vae", "memory", "ppo")
+STAGES = ("ppo_free", "collect", "vae", "memory", "imitation", "ppo")
 STAGE_DIR_NAMES = {"ppo_free": "stage1_ppo_free", "collect": "stage2_collect", "vae": "stage3_vae",
-                   "memory": "stage4_memory", "ppo": "stage5_ppo"}
+                   "memory": "stage4_memory", "imitation": "stage5a_imitation", "ppo": "stage5_ppo"}
+ENCODER_STAGES = ("ppo_free", "collect", "vae", "memory")  # what `seed_encoders` stands in for
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_PUBLISH_DIR = REPO_ROOT / "models" / "default" / "torch"
 
@@ -63,14 +64,50 @@ def run_stage(stage: str, run_dir: Path, cfg: TrainConfig, resume: bool) -> dict
         from mavrl_deploy.learning.train_memory import run_train_memory
 
         return run_train_memory(run_dir, cfg, resume=resume)
+    if stage == "imitation":
+        from mavrl_deploy.learning.imitation import run_imitation
+
+        return run_imitation(run_dir, cfg, resume=resume)
     raise ValueError(f"unknown stage {stage!r}; expected one of {STAGES}")
 
 
+def stages_of(cfg: TrainConfig) -> tuple[str, ...]:
+    """The stages a recipe runs, in order (the paper's recipe has no imitation stage)."""
+    return tuple(s for s in STAGES if s != "imitation" or cfg.recipe == "imitation")
+
+
+def seed_encoders(run_dir: Path, checkpoint: Path) -> list[Path]:
+    """Start a run from another model's trained VAE and LSTM: stages 1-4 are written as done from the checkpoint's
+    vae.pt / memory.pt, so `all` goes straight to the policy stages (a new policy recipe on a proven encoder)."""
+    import torch
+
+    from mavrl_deploy.learning.checkpoint import load_checkpoint
+
+    for stage in ENCODER_STAGES:
+        if (run_dir / STAGE_DIR_NAMES[stage]).exists():
+            raise FileExistsError(f"{run_dir / STAGE_DIR_NAMES[stage]}: exists; seed the encoders into a new run directory")
+    vae, memory, _, ck = load_checkpoint(checkpoint)
+    note = {"seeded_from": checkpoint.name if checkpoint.is_absolute() else str(checkpoint),
+            "network": ck.get("network", {})}
+    vdir, mdir = run_dir / STAGE_DIR_NAMES["vae"], run_dir / STAGE_DIR_NAMES["memory"]
+    vdir.mkdir(parents=True)
+    mdir.mkdir(parents=True)
+    torch.save(vae.state_dict(), vdir / "vae.pt")
+    torch.save(memory.state_dict(), mdir / "memory.pt")
+    write_json(mdir / "memory_config.json", {"state_dim": memory.state_dim, "recon_terms": list(memory.recon_terms),
+                                             "horizon_steps": memory.horizon_steps, "vae": "seeded"})
+    for stage in ENCODER_STAGES:
+        sdir = run_dir / STAGE_DIR_NAMES[stage]
+        sdir.mkdir(parents=True, exist_ok=True)
+        write_json(sdir / "DONE", note)
+    return [vdir / "vae.pt", mdir / "memory.pt", mdir / "memory_config.json"]
+
+
 def run_all(run_dir: Path, cfg: TrainConfig, resume: bool, evaluate: bool = True) -> dict[str, Any]:
-    """Stages 1-5 in order (those already DONE are skipped), then an evaluation of the stage-5 checkpoint."""
+    """The recipe's stages in order (those already DONE are skipped), then an evaluation of the stage-5 checkpoint."""
     setup_logging(run_dir)
     out: dict[str, Any] = {}
-    for stage in STAGES:
+    for stage in stages_of(cfg):
         sdir = run_dir / STAGE_DIR_NAMES[stage]
         if stage_done(sdir):
             LOG.info("all: %s already done, skipped", stage)

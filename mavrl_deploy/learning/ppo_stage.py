@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 from stable_baselines3 import PPO
+from tqdm import tqdm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
@@ -91,18 +92,29 @@ class StageCallback(BaseCallback):
     """New map per iteration, episode statistics per iteration (progress.csv, curves.png), periodic checkpoints."""
 
     def __init__(self, stage_dir: Path, env: MavrlVecEnv, schedule: MapSchedule, steps_per_iter: int,
-                 save_fn: Any, every_s: float, total_steps: int):
+                 save_fn: Any, every_s: float, total_steps: int, critic_warmup_iters: int = 0):
         super().__init__()
         self.stage_dir, self.vec, self.schedule = stage_dir, env, schedule
         self.steps_per_iter, self.save_fn, self.every_s, self.total_steps = steps_per_iter, save_fn, every_s, total_steps
+        self.critic_warmup_iters = int(critic_warmup_iters)
+        self.bar: tqdm | None = None
         self.episodes: list[dict] = []
         self.t_ckpt = time.monotonic()
         self.t_rollout = time.monotonic()
         self.radius: float | None = None
         self.trav = float("nan")
 
+    def _on_training_start(self) -> None:
+        self.bar = tqdm(total=self.total_steps, initial=self.model.num_timesteps, unit="step", desc=self.stage_dir.name,
+                        dynamic_ncols=True, mininterval=5.0)
+
+    def _on_training_end(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
     def _on_rollout_start(self) -> None:
         it = self.model.num_timesteps // self.steps_per_iter
+        set_actor_trainable(self.model.policy, it >= self.critic_warmup_iters)
         m = self.schedule.get(it)
         self.vec.batch.set_world(m)
         self.radius, self.trav = self.schedule.radius(it), m.trav_m
@@ -110,6 +122,8 @@ class StageCallback(BaseCallback):
         self.episodes = []
 
     def _on_step(self) -> bool:
+        if self.bar is not None:
+            self.bar.update(self.vec.num_envs)
         for info in self.locals["infos"]:
             if "outcome" in info:
                 self.episodes.append(info)
@@ -147,6 +161,23 @@ class StageCallback(BaseCallback):
             self.t_ckpt = time.monotonic()
 
 
+def set_actor_trainable(policy: MavrlActorCriticPolicy, trainable: bool) -> None:
+    """Freeze or free the actor (pi MLP, action head, log std): a warm-started actor waits while a fresh critic
+    learns its values, so that the first advantages, noise from an untrained critic, do not undo it."""
+    params = list(policy.mlp_extractor.policy_net.parameters()) + list(policy.action_net.parameters()) + [policy.log_std]
+    for p in params:
+        p.requires_grad_(trainable)
+
+
+def warm_start_from_imitation(policy: MavrlActorCriticPolicy, run_dir: Path) -> None:
+    """Copy stage 5a's student into the PPO actor (the same MLP: pi [256, 256] + action head, tanh mean)."""
+    from mavrl_deploy.learning.imitation import load_imitation_actor
+
+    actor = load_imitation_actor(run_dir)
+    policy.mlp_extractor.policy_net.load_state_dict(actor.pi_net.state_dict())
+    policy.action_net.load_state_dict(actor.action_net.state_dict())
+
+
 def _stage_modules(run_dir: Path, stage: str, cfg: TrainConfig) -> tuple[VAE, MemoryLSTM]:
     mc = cfg.memory
     if stage == "ppo_free":
@@ -172,7 +203,7 @@ def run_ppo_stage(run_dir: Path, cfg: TrainConfig, stage: str, resume: bool = Fa
         raise FileExistsError(f"{zip_path}: a {stage} run exists; pass --resume to continue it or use another --run-dir")
     stage_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.torch_threads)
-    env_cfg = EnvConfig()
+    env_cfg = EnvConfig(v_max_m_s=pc.v_max_m_s)
     vae, memory = _stage_modules(run_dir, stage, cfg)
     schedule = MapSchedule(stage, pc, cfg.seed, env_cfg)
     steps_per_iter = pc.n_envs * pc.n_steps
@@ -187,7 +218,10 @@ def run_ppo_stage(run_dir: Path, cfg: TrainConfig, stage: str, resume: bool = Fa
         model = PPO(MavrlActorCriticPolicy, env, learning_rate=lr, n_steps=pc.n_steps, batch_size=pc.batch_size,
                     n_epochs=pc.n_epochs, gamma=pc.gamma, gae_lambda=pc.gae_lambda, clip_range=pc.clip_range,
                     vf_coef=pc.vf_coef, max_grad_norm=pc.max_grad_norm, ent_coef=pc.ent_coef, seed=cfg.seed,
-                    device="cpu", verbose=0)
+                    device="cpu", verbose=0, policy_kwargs={"log_std_init": pc.log_std_init})
+        if pc.warm_start == "imitation":
+            warm_start_from_imitation(model.policy, run_dir)
+            LOG.info("%s: actor warm-started from %s", stage, run_dir / "stage5a_imitation" / "actor.pt")
     model.set_logger(configure(str(stage_dir / "sb3" / time.strftime("%Y%m%d-%H%M%S")), ["csv"]))
     ck_config = {"training": {"stage": stage, "config": to_dict(cfg), "env": to_dict(env_cfg)}}
 
@@ -201,7 +235,8 @@ def run_ppo_stage(run_dir: Path, cfg: TrainConfig, stage: str, resume: bool = Fa
         LOG.info("%s: checkpoint at %d steps -> %s", stage, model.num_timesteps, stage_dir)
 
     remaining = pc.total_steps - int(model.num_timesteps)
-    cb = StageCallback(stage_dir, env, schedule, steps_per_iter, save, pc.checkpoint_every_s, pc.total_steps)
+    cb = StageCallback(stage_dir, env, schedule, steps_per_iter, save, pc.checkpoint_every_s, pc.total_steps,
+                       critic_warmup_iters=pc.critic_warmup_iters if pc.warm_start != "none" else 0)
     t0 = time.monotonic()
     try:
         if remaining > 0:

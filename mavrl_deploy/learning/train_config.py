@@ -28,6 +28,10 @@ class PPOConfig:
     radius_m: tuple[float, float] = (3.0, 5.4)  # paper: then r = 3.0 + 2.4 u
     checkpoint_every_s: float = 300.0  # wall-clock period of the resumable checkpoint
     obstacle_free: bool = False  # stage 1
+    v_max_m_s: float = 3.0  # Eq. 5's lambda_v applies above this horizontal speed (EnvConfig.v_max_m_s)
+    warm_start: str = "none"  # stage 5: "none" (a fresh actor, the paper) or "imitation" (stage 5a's actor)
+    critic_warmup_iters: int = 0  # with a warm-started actor: iterations that train only the critic
+    log_std_init: float = -0.5  # exploration noise at the start (a warm-started actor needs less)
 
 
 @dataclass(frozen=True)
@@ -75,6 +79,25 @@ class MemoryConfig:
 
 
 @dataclass(frozen=True)
+class ImitationConfig:
+    """Stage 5a (our recipe, learning.imitation): DAgger from the privileged expert before PPO."""
+
+    rounds: int = 10
+    steps_per_round: int = 40_000  # env steps collected per round (all envs together)
+    n_envs: int = 40
+    steps_per_map: int = 100  # per env: a new map every 4,000 steps, as PPO's iterations
+    beta_decay_rounds: int = 5  # the expert's share of episodes falls from 1 (round 0) to 0 at this round
+    radius_m: tuple[float, float] = (2.0, 6.0)  # Poisson radius U(lo, hi): down to the benchmark's densest 2.1 m
+    free_map_share: float = 0.05  # maps without obstacles
+    expert_v_max_m_s: float = 5.0
+    epochs: int = 4
+    batch_size: int = 1024
+    learning_rate: float = 1e-3
+    max_samples: int = 600_000
+    action_weights: tuple[float, float, float, float] = (1.0, 1.0, 0.5, 1.0)
+
+
+@dataclass(frozen=True)
 class EvalConfig:
     """Evaluation over seeded maps the training never saw (map seeds from 10^6 up)."""
 
@@ -94,12 +117,31 @@ class TrainConfig:
     torch_threads: int = 1  # on this shared 2-core machine 1 thread beats 2 (oversubscription stalls the latter)
     encoder_precision: str = "bf16"  # the frozen encoder in the training env: "fp32" or "bf16" (FrozenEncoder)
     env_lanes: int = 2  # threads that each render + encode a share of the batch (MavrlVecEnv): one per core
+    recipe: str = "paper"  # "paper": stages 1-5 as published; "imitation": stage 5a (DAgger) warm-starts stage 5
     ppo_free: PPOConfig = field(default_factory=lambda: PPOConfig(total_steps=200_000, obstacle_free=True, warmup_iters=0))
     collect: CollectConfig = field(default_factory=CollectConfig)
     vae: VAEConfig = field(default_factory=VAEConfig)
     memory: MemoryConfig = field(default_factory=MemoryConfig)
+    imitation: ImitationConfig = field(default_factory=ImitationConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     evaluate: EvalConfig = field(default_factory=EvalConfig)
+
+    def __post_init__(self) -> None:
+        if self.recipe not in RECIPES:
+            raise ValueError(f"training config: recipe {self.recipe!r}; expected one of {RECIPES}")
+        if self.ppo.warm_start not in ("none", "imitation"):
+            raise ValueError(f"training config: ppo.warm_start {self.ppo.warm_start!r}; expected 'none' or 'imitation'")
+
+
+RECIPES = ("paper", "imitation")
+
+
+def imitation_config(seed: int = 0) -> TrainConfig:
+    """Our recipe: the paper's stages 1-4, DAgger from the privileged expert (stage 5a), then PPO from that actor
+    over maps as dense as the benchmark's densest (r 2.0-6.0 m), with room for speed (lambda_v above 5 m/s)."""
+    ppo = PPOConfig(warm_start="imitation", warmup_iters=0, radius_m=(2.0, 6.0), v_max_m_s=5.0, critic_warmup_iters=10,
+                    log_std_init=-1.2)
+    return TrainConfig(seed=seed, recipe="imitation", ppo=ppo)
 
 
 def tiny_config(seed: int = 0) -> TrainConfig:
@@ -117,7 +159,18 @@ def tiny_config(seed: int = 0) -> TrainConfig:
     )
 
 
-PRESETS = {"default": TrainConfig, "tiny": tiny_config}
+def tiny_imitation_config(seed: int = 0) -> TrainConfig:
+    """tiny_config with our recipe: two short DAgger rounds, then PPO from their actor."""
+    base = tiny_config(seed)
+    return dataclasses.replace(
+        base, recipe="imitation",
+        imitation=ImitationConfig(rounds=2, steps_per_round=80, n_envs=4, steps_per_map=10, beta_decay_rounds=1,
+                                  epochs=2, batch_size=32),
+        ppo=dataclasses.replace(base.ppo, warm_start="imitation", critic_warmup_iters=1, log_std_init=-1.2))
+
+
+PRESETS = {"default": TrainConfig, "paper": TrainConfig, "imitation": imitation_config, "tiny": tiny_config,
+           "tiny-imitation": tiny_imitation_config}
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -132,7 +185,7 @@ def _from(cls: type, data: dict[str, Any]) -> Any:
     kwargs: dict[str, Any] = {}
     for k, v in data.items():
         sub = {"ppo_free": PPOConfig, "ppo": PPOConfig, "collect": CollectConfig, "vae": VAEConfig,
-               "memory": MemoryConfig, "evaluate": EvalConfig}.get(k) if cls is TrainConfig else None
+               "memory": MemoryConfig, "imitation": ImitationConfig, "evaluate": EvalConfig}.get(k) if cls is TrainConfig else None
         if sub is not None:
             kwargs[k] = _from(sub, v)
         elif isinstance(v, list):
