@@ -13,7 +13,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the VAE, memory LSTM and PPO policy (paper stages 1-5), evaluate, publish",
                        description="The MAVRL training pipeline in the kinematic simulator. Every stage logs to "
                                    "RUN_DIR/train.log, checkpoints, and continues with --resume.")
-    s = p.add_subparsers(dest="train_cmd", required=True, metavar="{ppo-free,collect,vae,memory,imitation,ppo,all,evaluate,publish}")
+    s = p.add_subparsers(dest="train_cmd", required=True,
+                         metavar="{ppo-free,collect,vae,memory,imitation,ppo,all,evaluate,publish}")
     helps = {"ppo-free": "stage 1: PPO with random frozen VAE/LSTM on obstacle-free maps",
              "collect": "stage 2: depth sequences flown by the stage-1 policy",
              "vae": "stage 3: train the VAE (Eq. 1) on the collected images",

@@ -70,7 +70,7 @@ def fit_actor(actor: DeterministicActor, obs: np.ndarray, labels: np.ndarray, ic
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += float(loss.detach()) * len(idx)
             n += len(idx)
         last = total / max(n, 1)
     actor.eval()

@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 import torch
 from stable_baselines3 import PPO
-from tqdm import tqdm
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
+from tqdm import tqdm
 
 from mavrl_deploy.learning import maps
 from mavrl_deploy.learning.actor_critic import MavrlActorCriticPolicy

@@ -177,6 +177,10 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
+_SECTIONS = {"ppo_free": PPOConfig, "ppo": PPOConfig, "collect": CollectConfig, "vae": VAEConfig, "memory": MemoryConfig,
+             "imitation": ImitationConfig, "evaluate": EvalConfig}
+
+
 def _from(cls: type, data: dict[str, Any]) -> Any:
     names = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(data) - set(names)
@@ -184,8 +188,7 @@ def _from(cls: type, data: dict[str, Any]) -> Any:
         raise ValueError(f"training config: unknown keys {sorted(unknown)} for {cls.__name__}; expected {sorted(names)}")
     kwargs: dict[str, Any] = {}
     for k, v in data.items():
-        sub = {"ppo_free": PPOConfig, "ppo": PPOConfig, "collect": CollectConfig, "vae": VAEConfig,
-               "memory": MemoryConfig, "imitation": ImitationConfig, "evaluate": EvalConfig}.get(k) if cls is TrainConfig else None
+        sub = _SECTIONS.get(k) if cls is TrainConfig else None
         if sub is not None:
             kwargs[k] = _from(sub, v)
         elif isinstance(v, list):
