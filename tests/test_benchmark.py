@@ -335,3 +335,58 @@ def test_merge_summary_and_gap_from_rows(tmp_path):
     full = [dict(_row("a", 1, 0, False), mode="full"), dict(_row("a", 2, 0, True), mode="full")]
     lines = success_gap_lines(full, a)
     assert "gap_a_trials=2" in lines and "gap_full_minus_kinematic_a_success_points=-50.0" in lines
+
+
+def test_one_sided_permutation_test_against_scipy_and_its_direction():
+    """The one-sided p against scipy.stats.permutation_test (the same statistic, 20k resamples each), and the
+    direction: a clearly better a gives a small p for "greater" and a large one for "less"."""
+    from scipy import stats as sps
+
+    rng = np.random.default_rng(5)
+    a = (rng.random(60) < 0.8).astype(float)
+    b = (rng.random(60) < 0.6).astype(float)
+    ours = permutation_test(a, b, 20_000, seed=1, alternative="greater")[1]
+    ref = sps.permutation_test((a, b), lambda x, y, axis: np.mean(x, axis=axis) - np.mean(y, axis=axis),
+                               permutation_type="independent", n_resamples=20_000, alternative="greater",
+                               vectorized=True, random_state=2).pvalue
+    assert ours == pytest.approx(ref, abs=0.01)
+    assert ours < 0.05 < permutation_test(a, b, 5_000, seed=1, alternative="less")[1]
+    two = permutation_test(a, b, 20_000, seed=1)[1]
+    assert ours < two  # the directed test spends its whole level on one side
+    with pytest.raises(ValueError, match="alternative"):
+        permutation_test(a, b, 10, alternative="bigger")
+
+
+def test_holm_adjustment():
+    from mavrl_deploy.benchmark.stats import holm
+
+    # Holm's step-down by hand: sorted 0.01, 0.02, 0.04, 0.30 -> x4, x3, x2, x1 with a running maximum.
+    assert holm([0.04, 0.01, 0.30, 0.02]) == pytest.approx([0.08, 0.04, 0.30, 0.06])
+    assert holm([0.5, 0.6]) == pytest.approx([1.0, 1.0])
+    assert holm([]) == []
+    with pytest.raises(ValueError, match="holm"):
+        holm([0.1, 1.5])
+
+
+def test_claims_are_one_sided_and_every_group_is_holm_adjusted():
+    from mavrl_deploy.benchmark import report
+
+    # The model under test (first stack) wins 10/10 against current_only's 4/10 and the reactive planner's 5/10.
+    rows = ([_row("model", s, k, True) for s in (1, 2) for k in range(5)]
+            + [_row("current_only", s, k, k < 2) for s in (1, 2) for k in range(5)]
+            + [_row("reactive", s, k, k < 3 or (s == 1 and k == 3)) for s in (1, 2) for k in range(5)])
+    summary = report.summarise(rows, 4000)
+    by = {(p["a"], p["b"]): p for p in summary["pvalues"] if p["group"] == "all"}
+    mc, mr, cr = by[("model", "current_only")], by[("model", "reactive")], by[("current_only", "reactive")]
+    assert mc["claim"] and mr["claim"] and cr["claim"] is None and "p_one_sided" not in cr
+    assert mc["p_one_sided"] < mc["p"]  # directed, and in the claimed direction
+    family = [mc["p_one_sided"], mr["p_one_sided"], cr["p"]]
+    from mavrl_deploy.benchmark.stats import holm
+
+    assert [mc["p_holm"], mr["p_holm"], cr["p_holm"]] == pytest.approx(holm(family))
+    lines = report.figure_lines(summary, "kinematic")
+    assert any(line.startswith("kinematic_p_model_gt_current_only=") for line in lines)
+    assert any(line.startswith("kinematic_p_holm_model_gt_reactive=") for line in lines)
+    assert any(line.startswith("kinematic_p_holm_current_only_vs_reactive=") for line in lines)
+    md = "\n".join(report.markdown_tables(summary, "kinematic"))
+    assert "p(>)=" in md and "Holm" in md

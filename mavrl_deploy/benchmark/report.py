@@ -4,7 +4,8 @@ trials.csv / trials.json: every trial (stack, map seed, trial index, start, goal
 `mavrl dry-run --world SEED --goal E N U` line that replays it). summary.json / summary.md: per stack and
 radius group (and "all") the success / collision / timeout rates, mean speed, AGV, path excess, energy,
 relative end distance and processing time, and the permutation-test p-values of the success difference for
-every pair of stacks per group.
+every pair of stacks per group: two-sided, one-sided where a claim has a direction (CLAIMS: the model under
+test against that baseline), and Holm-adjusted over each group's pairs.
 """
 
 from __future__ import annotations
@@ -20,7 +21,12 @@ from typing import Any
 import numpy as np
 
 from mavrl_deploy.benchmark.runners import TrialResult
-from mavrl_deploy.benchmark.stats import permutation_test
+from mavrl_deploy.benchmark.stats import holm, permutation_test
+
+# Claims with a direction, tested one-sided: the model under test (the first stack) against these baselines.
+CLAIMS = {"current_only": "memory beats the current-only latent (paper §V-B)",
+          "fixed_speed": "varying speed beats fixed speed (paper §V-B)",
+          "reactive": "the learned policy beats the reactive planner on the same depth and MPC"}
 
 CSV_FIELDS = ("stack", "kind", "model_dir", "mode", "group", "group_label", "radius_m", "map_seed", "trial", "start_e_m",
               "start_n_m", "start_u_m", "start_yaw_enu_rad", "goal_e_m", "goal_n_m", "goal_u_m", "outcome", "success",
@@ -78,13 +84,21 @@ def summarise(rows: list[dict[str, Any]], n_permutations: int = 10_000) -> dict[
     table = {s: {g: aggregate(sel(s, g)) for g in groups} for s in stacks}
     pvalues = []
     for (i, a), (j, b) in itertools.combinations(enumerate(stacks), 2):
+        claim = CLAIMS.get(b) if i == 0 else None
         for g in groups:
             xa = [float(bool(r["success"])) for r in sel(a, g)]
             xb = [float(bool(r["success"])) for r in sel(b, g)]
             if xa and xb:
                 diff, p = permutation_test(xa, xb, n_permutations, seed=1000 * i + j)
-                pvalues.append({"a": a, "b": b, "group": g, "success_a": float(np.mean(xa)), "success_b": float(np.mean(xb)),
-                                "diff": diff, "p": p, "n_a": len(xa), "n_b": len(xb)})
+                row = {"a": a, "b": b, "group": g, "success_a": float(np.mean(xa)), "success_b": float(np.mean(xb)),
+                       "diff": diff, "p": p, "n_a": len(xa), "n_b": len(xb), "claim": claim}
+                if claim:
+                    row["p_one_sided"] = permutation_test(xa, xb, n_permutations, seed=1000 * i + j, alternative="greater")[1]
+                pvalues.append(row)
+    for g in groups:  # one family per group: the p each pair is judged by (one-sided for a claim)
+        family = [p for p in pvalues if p["group"] == g]
+        for p, adj in zip(family, holm([p.get("p_one_sided", p["p"]) for p in family]), strict=True):
+            p["p_holm"] = adj
     return {"stacks": stacks, "groups": groups, "table": table, "pvalues": pvalues, "n_permutations": n_permutations}
 
 
@@ -107,15 +121,20 @@ def markdown_tables(summary: dict[str, Any], mode: str) -> list[str]:
         lines.append("")
     pairs = list(dict.fromkeys((p["a"], p["b"]) for p in summary["pvalues"]))
     if pairs:
-        lines += [f"Success difference a - b and its permutation-test p-value ({summary['n_permutations']} permutations, "
-                  "two-sided)", "",
+        lines += [f"Success difference a - b and its permutation-test p-value ({summary['n_permutations']} permutations; "
+                  "two-sided, or one-sided `>` where the pair is a claim; Holm-adjusted over each group's pairs)", "",
                   "| group | " + " | ".join(f"{a} - {b}" for a, b in pairs) + " |", "|---|" + "---|" * len(pairs)]
         by = {(p["a"], p["b"], p["group"]): p for p in summary["pvalues"]}
         for g in summary["groups"]:
             cells = []
             for a, b in pairs:
                 p = by.get((a, b, g))
-                cells.append("-" if p is None else f"{p['diff']:+.2f} (p={p['p']:.3f})")
+                if p is None:
+                    cells.append("-")
+                elif "p_one_sided" in p:
+                    cells.append(f"{p['diff']:+.2f} (p(>)={p['p_one_sided']:.3f}, Holm {p['p_holm']:.3f})")
+                else:
+                    cells.append(f"{p['diff']:+.2f} (p={p['p']:.3f}, Holm {p['p_holm']:.3f})")
             lines.append(f"| {g} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
@@ -133,6 +152,11 @@ def figure_lines(summary: dict[str, Any], mode: str) -> list[str]:
     for p in summary["pvalues"]:
         if p["group"] == "all":
             out.append(f"{mode}_p_{p['a']}_vs_{p['b']}={p['p']:.4f}")
+            if "p_one_sided" in p:
+                out.append(f"{mode}_p_{p['a']}_gt_{p['b']}={p['p_one_sided']:.4f}")
+            if "p_holm" in p:
+                kind = "gt" if "p_one_sided" in p else "vs"
+                out.append(f"{mode}_p_holm_{p['a']}_{kind}_{p['b']}={p['p_holm']:.4f}")
     return out
 
 

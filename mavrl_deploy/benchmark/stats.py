@@ -1,4 +1,8 @@
-"""Statistics as the paper's §V: a two-sided permutation test for the difference in success rate between two stacks.
+"""Statistics as the paper's §V: a permutation test for the difference in success rate between two stacks.
+
+Two-sided by default; one-sided ("greater": a's mean above b's) where a claim has a direction, e.g. memory
+beats the current-only latent. Many pairs make many tests, so `holm` adjusts a family's p-values (Holm 1979:
+step-down Bonferroni, which controls the family-wise error rate under any dependence between the tests).
 
 The test statistic is mean(a) - mean(b) over the per-trial outcomes (1 = success); under the null hypothesis
 the stack labels are exchangeable, so the p-value is the share of label permutations whose |difference| is at
@@ -24,11 +28,18 @@ def _check(a, b) -> tuple[np.ndarray, np.ndarray]:
     return x, y
 
 
-def permutation_test(a, b, n_permutations: int = 10_000, seed: int = 0) -> tuple[float, float]:
-    """(observed mean(a) - mean(b), two-sided p-value) from n_permutations random relabellings (seeded)."""
+ALTERNATIVES = ("two-sided", "greater", "less")
+
+
+def permutation_test(a, b, n_permutations: int = 10_000, seed: int = 0, alternative: str = "two-sided"
+                     ) -> tuple[float, float]:
+    """(observed mean(a) - mean(b), p-value) from n_permutations random relabellings (seeded); alternative
+    "greater" tests mean(a) > mean(b), "less" mean(a) < mean(b)."""
     x, y = _check(a, b)
     if n_permutations < 1:
         raise ValueError(f"permutation test: n_permutations = {n_permutations}; expected >= 1")
+    if alternative not in ALTERNATIVES:
+        raise ValueError(f"permutation test: alternative {alternative!r}; expected one of {ALTERNATIVES}")
     pooled = np.concatenate([x, y])
     n, na = len(pooled), len(x)
     observed = float(x.mean() - y.mean())
@@ -42,8 +53,27 @@ def permutation_test(a, b, n_permutations: int = 10_000, seed: int = 0) -> tuple
         idx = np.argsort(rng.random((k, n)), axis=1)[:, :na]
         sa = pooled[idx].sum(axis=1)
         d = sa / na - (total - sa) / (n - na)
-        extreme += int(np.count_nonzero(np.abs(d) >= abs(observed) - tol))
+        if alternative == "greater":
+            extreme += int(np.count_nonzero(d >= observed - tol))
+        elif alternative == "less":
+            extreme += int(np.count_nonzero(d <= observed + tol))
+        else:
+            extreme += int(np.count_nonzero(np.abs(d) >= abs(observed) - tol))
     return observed, (1.0 + extreme) / (1.0 + n_permutations)
+
+
+def holm(pvalues: list[float]) -> list[float]:
+    """Holm-adjusted p-values, in the input's order: the k-th smallest of m becomes max over j <= k of
+    min(1, (m - j + 1) p_(j))."""
+    p = np.asarray(pvalues, dtype=float)
+    if p.ndim != 1 or not np.all((p >= 0.0) & (p <= 1.0)):
+        raise ValueError(f"holm: p-values must be a list of numbers in [0, 1], got {pvalues!r}")
+    m = len(p)
+    order = np.argsort(p, kind="stable")
+    adjusted = np.minimum(1.0, np.maximum.accumulate((m - np.arange(m)) * p[order]))
+    out = np.empty(m)
+    out[order] = adjusted
+    return [float(v) for v in out]
 
 
 def exact_permutation_p(a, b) -> float:
