@@ -123,6 +123,15 @@ def test_sb3_policy_tanh_mean_and_deterministic_actor_agree():
     assert float(det.abs().max()) <= 1.0
 
 
+def test_published_from_names_the_run_never_a_machine_path(tmp_path):
+    from mavrl_deploy.learning.pipeline import published_from
+
+    run = tmp_path / "runs" / "default"
+    assert published_from(run, run / "stage5_ppo" / "ckpt") == "default/stage5_ppo/ckpt"
+    assert published_from(run, run / "snapshot_1014800") == "default/snapshot_1014800"
+    assert published_from(run, tmp_path / "elsewhere" / "ckpt_1298800") == "ckpt_1298800"
+
+
 def test_tiny_pipeline_end_to_end_resume_and_publish(tmp_path, capsys):
     """Every stage at a tiny budget through the CLI (real worlds, camera, depth preprocessing, SB3 PPO)."""
     from mavrl_deploy.cli import main
@@ -162,6 +171,7 @@ def test_tiny_pipeline_end_to_end_resume_and_publish(tmp_path, capsys):
     dest = tmp_path / "models" / "default" / "torch"
     assert main(["train", "publish", "--run-dir", str(run), "--dest", str(dest)]) == 0
     assert {p.name for p in dest.iterdir()} == {"vae.pt", "memory.pt", "policy.pt", "config.json"}
+    assert load_checkpoint(dest)[3]["training"]["published_from"] == "run/stage5_ppo/ckpt"
     (dest.parent / "manifest.json").write_text("{}")  # an exported model folder: publish refuses to break it
     assert main(["train", "publish", "--run-dir", str(run), "--dest", str(dest)]) == 1
     assert "manifest.json" in capsys.readouterr().err

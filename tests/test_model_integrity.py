@@ -136,3 +136,14 @@ def test_mavrl_fly_refuses_a_damaged_model_before_opening_the_link(model_copy, t
     assert "mavrl fly: cannot load the model:" in err
     assert re.search(expected, err), err
     assert not (tmp_path / "logs").exists(), "nothing started: no flight log was created"
+
+
+def test_the_shipped_model_card_and_manifest_name_no_machine_path():
+    """What the shipped model says of its origin is the run's name, not a path on the machine that trained it."""
+    folder = REPO_ROOT / "models" / "default"
+    manifest = verify_model_dir(folder)
+    published = manifest.training_config["training"]["published_from"]
+    assert not Path(published).is_absolute() and published.startswith("default/"), published
+    card = (folder / "MODEL_CARD.md").read_text(encoding="utf-8")
+    assert f"| published_from | {published} |" in card
+    assert not re.search(r"(^|[\s`(|])/(tmp|home|work|root|var)/", card), "MODEL_CARD.md names a machine path"

@@ -125,6 +125,16 @@ def run_all(run_dir: Path, cfg: TrainConfig, resume: bool, evaluate: bool = True
     return out
 
 
+def published_from(run_dir: Path, src: Path) -> str:
+    """Where a published checkpoint came from, as RUN_NAME/PATH_IN_RUN (e.g. default/stage5_ppo/ckpt): it goes into the
+    manifest and the model card, so it names the run, never an absolute or temporary path of the machine that trained
+    it. A checkpoint outside the run directory (a frozen copy) is named by its folder alone."""
+    run, ckpt = run_dir.resolve(), src.resolve()
+    if ckpt.is_relative_to(run):
+        return f"{run.name}/{ckpt.relative_to(run).as_posix()}"
+    return ckpt.name
+
+
 def publish(run_dir: Path, dest: Path = DEFAULT_PUBLISH_DIR, src: Path | None = None, eval_dir: Path | None = None,
             force: bool = False) -> list[Path]:
     """Copy the stage-5 checkpoint (fp32 weights + config.json; `src` for another one, e.g. a frozen snapshot) and the
@@ -142,7 +152,7 @@ def publish(run_dir: Path, dest: Path = DEFAULT_PUBLISH_DIR, src: Path | None = 
     vae, memory, actor, cfg = load_checkpoint(src)
     for key in ("depth_preprocessing", "depth_preprocessing_note", "x_t", "act_max", "policy_period_s"):
         cfg.pop(key, None)
-    cfg.setdefault("training", {})["published_from"] = str(src)
+    cfg.setdefault("training", {})["published_from"] = published_from(run_dir, src)
     save_checkpoint(dest, vae, memory, actor, cfg)
     written = [dest / name for name in CHECKPOINT_FILES]
     extras = {run_dir / "stage5_ppo" / "curves.png": "curves_stage5_ppo.png",
