@@ -6,7 +6,7 @@ daemon's loop over MAVLink/UDP and the camera socket, D435i camera, MPC, latency
 the map's start to its goal, and flies the same model's torch weights (MODEL/torch, what export copied) on the
 same maps in the kinematic training environment through the training engineer's evaluation code
 (mavrl_deploy.learning.evaluate._fly_map; that env draws its own start/goal pairs on the map, --kin-episodes
-per map). The kinematic figure is the baseline measured in the same process: the issue's target is
+per map). The kinematic figure is the baseline measured in the same process: the target is
 dry_run_success >= 16/20 and no more than 2 below it.
 
 Figures (one name=value line each, also in bench/results/dry_run_success.json):

@@ -9,7 +9,7 @@ the p50/p99 lines are those wall times. The baseline is `Quadrotor.step` alone a
 tick (no control, no MAVLink). The camera uses the
 calibration's noise model ([sim] depth_noise, "parametric") unless --noise says otherwise.
 
-The process pins itself to one CPU (sched_setaffinity) and numba to one thread, as the issue's target is
+The process pins itself to one CPU (sched_setaffinity) and numba to one thread, as the target is
 "on one core".
 
     python bench/sim_speed.py            # about a minute

@@ -31,7 +31,7 @@ OUTCOME_NAMES = {ARRIVED: "arrived", COLLIDED: "collision", EXCEEDED: "exceed", 
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """Training environment constants (paper §IV; the issue's reference coefficients)."""
+    """Training environment constants (paper §IV and the reference coefficients)."""
 
     dt_s: float = 0.1  # policy period = the training sim_dt (the LSTM's T counts these steps)
     max_episode_s: float = 100.0  # timeout
@@ -40,7 +40,7 @@ class EnvConfig:
     v_max_m_s: float = 3.0  # lambda_v applies only above this horizontal speed
     lambda_d: float = -0.001  # x ln(d_hor + 1)
     lambda_b: float = -0.003  # x |chi' + psi - beta'| (rad)
-    lambda_v: float = -0.01  # x v_hor when v_hor > v_max (the issue gives no value; -0.01 costs 0.04/step at 4 m/s)
+    lambda_v: float = -0.01  # x v_hor when v_hor > v_max (no reference value; -0.01 costs 0.04/step at 4 m/s)
     lambda_z: float = -0.002  # x |d_z| (m)
     lambda_f: float = -0.003  # x |chi'| (rad)
     lambda_a: float = -0.0005  # x ||a_t - a_t-1|| (m/s^2, the three acceleration components)

@@ -114,7 +114,7 @@ def test_two_process_mission_takeoff_goal_landing(flight_models, mission, tmp_pa
                            and events["takeoff_done"] < m.payload["t_s"] < events["goal_reached"]])
         ended = [m.payload["message"] for m in reader.messages(["/log"]) if "flight ended" in m.payload["message"]]
     assert s.complete and set(TOPICS) <= set(s.topics), set(TOPICS) - set(s.topics)
-    # Real time on a shared machine: the loop must hold at least the issue's 50 Hz floor (configured 100 Hz).
+    # Real time on a shared machine: the loop must hold at least a 50 Hz floor (configured 100 Hz).
     assert len(rate_t) / (events["goal_reached"] - events["takeoff_done"]) >= 50.0
     assert np.max(np.diff(rate_t)) < 0.25     # never a gap near PX4's 1 s offboard-loss timeout
     # between ticks the loop took the telemetry in as it came (FlightLoop._idle_until): most bursts, not the ticks

@@ -1,6 +1,6 @@
 """AvoidBench trial metrics: A* reference length on an inflated occupancy grid, success, AGV, path excess, energy.
 
-Definitions (AvoidBench, Yu et al. 2023, as the issue states them; all horizontal, world ENU):
+Definitions (AvoidBench, Yu et al. 2023; all horizontal, world ENU):
 - success: the drone came within `goal_tolerance_m` (0.8 m) of the goal horizontally with no collision before.
 - reference length: the shortest 8-connected path on a `cell_m` (0.1-0.15 m) grid at the flight altitude
   from start to goal, cells whose centre is closer than the drone's half-width to an obstacle being blocked
