@@ -41,7 +41,7 @@ sys.path.insert(0, str(REPO_ROOT))
 RESULTS = REPO_ROOT / "bench" / "results" / "mpc.json"
 TICK_S = 0.01
 POLICY_S = 0.1
-ACT_MAX = np.array([4.0, 4.0, 1.0, 0.6])  # DESIGN.md §1
+ACT_MAX = np.array([4.0, 4.0, 1.0, 0.6])  # the policy's act_max (paper §III)
 
 
 class PolicyLikeReference:

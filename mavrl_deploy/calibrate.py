@@ -32,7 +32,7 @@ from mavrl_deploy.records import CameraIntrinsics
 GRAVITY_M_S2 = 9.80665
 QUAD_MIN_SPAN = 0.1          # thrust span (5th..95th percentile) needed before a curvature is believed
 MIN_SAMPLES = 50
-# The policy's action scale (DESIGN.md §1, paper §III): ax, ay, az (m/s^2), yaw rate (rad/s).
+# The policy's action scale (paper §III): ax, ay, az (m/s^2), yaw rate (rad/s).
 ACT_MAX = (4.0, 4.0, 1.0, 0.6)
 TRAIN_HFOV_DEG = 70.0
 

@@ -1,6 +1,6 @@
 """Raw z16 depth -> the network's 256x256 uint8 input: the ONE preprocessing used by training, sim,
 flight and fine-tuning (numpy + OpenCV, and one compiled loop: area_kernel.py), plus the camera pose
-from the body attitude and the optional gravity-aligned re-projection (DESIGN.md §4 "Tilt").
+from the body attitude and the optional gravity-aligned re-projection (docs/architecture.md, "Tilt").
 
 The network's view is the training camera of the paper's reference code: a 256x256 pinhole with a
 70 deg horizontal field, square pixels (`DepthPreprocessSpec.target_intrinsics`). Every source camera

@@ -7,7 +7,7 @@ to compensate the latency of the command.
 
 Model: position and velocity (constant velocity, `cv`) or position, velocity and acceleration
 (constant acceleration, `ca`) per ENU axis, updated by LOCAL_POSITION_NED position + velocity.
-Attitude is handled simply (DESIGN.md): the latest quaternion, carried to the requested time by
+Attitude is handled simply: the latest quaternion, carried to the requested time by
 integrating the latest body rates. The filter keeps `history_s` of posteriors so a past time is
 answered from the posterior just before it (causal: what the filter knew then, carried forward).
 

@@ -75,7 +75,7 @@ class GraphSpec:
 
 @dataclass(frozen=True)
 class ActionSpec:
-    """How the policy's tanh output maps to the physical command (DESIGN.md §1)."""
+    """How the policy's tanh output maps to the physical command."""
 
     scale: tuple[float, ...]        # act_max: action = tanh(mean) * scale, applied inside policy.onnx
     names: tuple[str, ...]          # e.g. accel_forward_m_s2, ..., yaw_rate_rad_s

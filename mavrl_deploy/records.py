@@ -1,4 +1,4 @@
-"""Typed records passed between stages of the data path (DESIGN.md §1), and camera intrinsics.
+"""Typed records passed between stages of the data path (docs/architecture.md), and camera intrinsics.
 
 Every field names its frame and unit. Records are immutable; arrays inside them are not copied,
 so producers must not mutate an array after handing it over.
@@ -61,7 +61,7 @@ class DepthFrame:
 
 @dataclass(frozen=True)
 class PolicyAction:
-    """The policy's command (DESIGN.md §1): heading-frame acceleration and yaw rate, physical units."""
+    """The policy's command (docs/architecture.md): heading-frame acceleration and yaw rate, physical units."""
 
     accel_heading_m_s2: np.ndarray  # (3,) heading frame (yaw-only FLU): forward, left, up
     yaw_rate_rad_s: float           # + counter-clockwise seen from above (ENU)

@@ -212,7 +212,7 @@ def depth_frame_problem(frame, depth_min_m: float, depth_max_m: float, min_valid
 
 def preflight_checks(inp: SupervisorInputs, safety: SafetyConfig, flight: FlightConfig,
                      goal_enu_m: np.ndarray) -> tuple[PreflightCheck, ...]:
-    """Every check that must pass before arming, in one place (STYLE.md 8)."""
+    """Every check that must pass before arming, in one place."""
     tm = inp.telemetry
     now = inp.now_s
     checks: list[PreflightCheck] = []

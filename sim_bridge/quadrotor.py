@@ -2,7 +2,7 @@
 
 Inputs are what an autopilot's inner loop receives (PX4 `vehicle_rates_setpoint`): body rates in FRD and a
 normalised collective thrust 0..1, carried by `mavrl_deploy.records.RateThrustCommand`. The state is kept in
-world ENU / body FLU (DESIGN.md §3); FRD rates are converted once through `mavrl_deploy.frames`.
+world ENU / body FLU (docs/architecture.md); FRD rates are converted once through `mavrl_deploy.frames`.
 
 Model, integrated at `physics_rate_hz` (>= 500 Hz) with semi-implicit Euler and an exact quaternion
 exponential for the attitude:

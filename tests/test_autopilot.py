@@ -198,7 +198,7 @@ def link():
 
 
 def test_px4_mode_encoding_matches_the_observed_values():
-    # PX4_BEHAVIOUR.md / the tlog: custom_mode main << 16 | sub << 24 and these base_mode values.
+    # docs/px4.md / the tlog: custom_mode main << 16 | sub << 24 and these base_mode values.
     assert px4_custom_mode(*MODE_LOITER) == 50593792
     assert px4_custom_mode(*MODE_OFFBOARD) == 393216
     assert px4_custom_mode(*MODE_POSCTL) == 196608

@@ -3,7 +3,7 @@
 - cut for 0.3 s (under safety.telemetry_stale_s) mid-avoid: late telemetry brakes on the autopilot's position
   controller through the gap, then the policy resumes and the mission arrives;
 - cut for 3 s while hovering at the goal: telemetry goes stale -> RELEASED; the autopilot's offboard-loss
-  failsafe (COM_OF_LOSS_T, PX4_BEHAVIOUR.md) holds position; the link coming back does not make the daemon grab
+  failsafe (COM_OF_LOSS_T, docs/px4.md) holds position; the link coming back does not make the daemon grab
   the vehicle again (RELEASED is final: the pilot or the autopilot has it).
 - cut for 3 s mid-avoid: the autopilot keeps flying our last setpoint for COM_OF_LOSS_T (1 s), then its failsafe
   holds position: the vehicle ends hovering. That is safe because the daemon sends attitude targets

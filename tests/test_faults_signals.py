@@ -3,7 +3,7 @@
 `sim_bridge.server.SimServer` runs the PX4-like autopilot (its own thread, UDP) and the camera (a child process,
 Unix socket); `python -m mavrl_deploy.cli fly` flies the goal-seeking test model against it. In the avoid phase:
 - SIGKILL: nothing of ours runs any more; the autopilot's offboard-loss failsafe (COM_OF_LOSS_T = 1 s, then
-  COM_OBL_RC_ACT = Position: PX4_BEHAVIOUR.md) takes over and holds, and the flight log (no footer: the writer
+  COM_OBL_RC_ACT = Position: docs/px4.md) takes over and holds, and the flight log (no footer: the writer
   died) reads up to its last flush (logging.flush_period_s) before the kill;
 - SIGTERM: the daemon lands (AUTO.LAND), disarms, exits 0 and closes the log (complete, with a footer).
 Both print the time from the signal to the safe state (hovering in the failsafe / landed and disarmed).

@@ -226,7 +226,7 @@ def test_lockstep_mission_takeoff_goal_land_and_log(flight_models, empty_world, 
 
 @pytest.mark.integration
 def test_arming_streams_setpoints_first_and_abort_lands(flight_models, empty_world, tmp_path):
-    """PX4_BEHAVIOUR.md: setpoints stream ~1.5 s before OFFBOARD + arm; an abort mid-avoid lands (SIGTERM's path)."""
+    """docs/px4.md: setpoints stream ~1.5 s before OFFBOARD + arm; an abort mid-avoid lands (SIGTERM's path)."""
     from mavrl_deploy.dryrun import fly_lockstep
     from mavrl_deploy.safety import Phase
 

@@ -4,7 +4,7 @@ truncated, corrupted and empty MCAP flight logs given to every reader (FlightLog
 `mavrl log info`, `mavrl log export`, `mavrl calibrate hover-thrust`).
 
 Neither MAVLink side raises, both count what they dropped, and both keep serving the genuine peer afterwards
-(as PX4 does: PX4_BEHAVIOUR.md, "Random bytes and a command from an unexpected system id do not disturb it").
+(as PX4 does: docs/px4.md, "Random bytes and a command from an unexpected system id do not disturb it").
 Every flood has a fixed size (a few thousand datagrams, seeded) and runs the sim in lockstep, so it is
 bounded in count and in time. Damaged logs give a clear error or the complete part, never anything else.
 (tests/test_flightlog.py already counts the messages of cut and corrupted files and covers `log info` on an

@@ -499,7 +499,7 @@ def _started_sim_autopilot(autopilot, cfg):
 
 @pytest.mark.integration
 def test_px4_arming_protocol_against_the_sim_autopilot():
-    """PX4_BEHAVIOUR.md: OFFBOARD while disarmed is accepted with no setpoints, arming is then refused;
+    """docs/px4.md: OFFBOARD while disarmed is accepted with no setpoints, arming is then refused;
     after ~1.5 s of SET_ATTITUDE_TARGET it arms, and thrust above hover climbs (ENU z grows)."""
     autopilot = pytest.importorskip("sim_bridge.autopilot")
     from mavrl_deploy.config import load_sim_config

@@ -9,7 +9,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 
 # Physical action = tanh(mean) * ACT_MAX: body(heading)-frame ax, ay, az (m/s^2) and yaw rate (rad/s)
-# (DESIGN.md §1; the reference's act_max).
+# (paper §III; the reference's act_max).
 ACT_MAX = (4.0, 4.0, 1.0, 0.6)
 Z_DIM = 256
 STATE_DIM = 7

@@ -1,6 +1,6 @@
 """Depth sensors behind one small interface: the RealSense (realsense.py), the sim camera client (sim.py).
 
-`DepthSource` is what the flight loop reads once per tick (STYLE.md 7):
+`DepthSource` is what the flight loop reads once per tick:
 - `latest()` returns the newest `DepthFrame` received so far, or None before the first; it never blocks
   and returns the same object until a newer frame arrives (the loop tells new frames by `seq`).
 - `DepthFrame.stamp_s` is the exposure time on the FLIGHT clock (the clock the loop was given), so the
