@@ -68,9 +68,6 @@ SECTIONS = (
             "python bench/dry_run_success.py",
             "As above with `mavrl dry-run` itself: the simulator as its own process, in real time. Which maps "
             "fail varies from one real-time run to the next."),
-    Section("dry_run_success_lockstep_gravity_align", "Lockstep dry runs with gravity alignment",
-            "python bench/dry_run_success.py --lockstep (with [policy] gravity_align = true)",
-            "The lockstep bench with depth re-projected into a level virtual camera before depth.py."),
     Section("soak", "Soak", "python bench/soak.py --minutes 10",
             "Repeated lockstep missions with one policy, MPC and log writer per process: failsafes, deadline "
             "misses, memory growth after the warm-up missions (target <= 5 %) and log messages lost (target 0)."),
