@@ -1,11 +1,11 @@
 """The real-time flight loop: one class that `mavrl fly`, `mavrl dry-run` and the benchmarks run, only the backends differ.
 
-One `FlightLoop.tick()` is one control step (DESIGN.md §1):
+One `FlightLoop.tick()` is one control step (docs/architecture.md):
   poll the MAVLink link -> feed the estimator -> take the newest depth frame -> supervisor step ->
   execute its directive -> log.
 Executing a directive (safety.Action):
 - ARM: stream neutral rate setpoints (zero rates, zero thrust) for ARM_STREAM_S first, because PX4 refuses
-  to arm in OFFBOARD until a setpoint stream exists (PX4_BEHAVIOUR.md: "after ~1.5 s of SET_ATTITUDE_TARGET
+  to arm in OFFBOARD until a setpoint stream exists (docs/px4.md: "after ~1.5 s of SET_ATTITUDE_TARGET
   setpoints, OFFBOARD is accepted"), then DO_SET_MODE(companion mode) and ARM as non-blocking commands,
   streaming on every tick while their COMMAND_ACKs are outstanding. A rejection reaches the supervisor as
   `command_error` (-> ABORTED on the ground); a TEMPORARILY_REJECTED arm is retried a few times.
@@ -96,7 +96,7 @@ from mavrl_deploy.tick_gate import TickGate
 
 log = logging.getLogger(__name__)
 
-# PX4 needs a setpoint stream before it accepts OFFBOARD + arm (PX4_BEHAVIOUR.md: ~1.5 s).
+# PX4 needs a setpoint stream before it accepts OFFBOARD + arm (docs/px4.md: ~1.5 s).
 ARM_STREAM_S = 1.5
 # A TEMPORARILY_REJECTED arm (PX4: setpoints not fresh yet) is retried this often, this far apart.
 ARM_RETRIES = 3

@@ -4,7 +4,7 @@ Writer (`FlightLogWriter`): the flight loop calls `log_*()`; each call stamps th
 flight clock and queues it (a few microseconds, never blocks, never raises). A writer thread turns
 records into JSON and MCAP messages, closes a chunk and flushes the file every `flush_period_s`
 (and whenever a chunk passes `chunk_size_kb`), so a SIGKILLed process loses at most the last
-flush period: the MCAP non-seeking reader still reads every chunk before that (DESIGN.md §5).
+flush period: the MCAP non-seeking reader still reads every chunk before that.
 An I/O error (disk full) stops logging with `failure` set; the flight goes on. Queue overflow
 drops records and counts them (`stats().dropped`).
 

@@ -1,6 +1,6 @@
 """Embedded MPC: the policy's heading-frame acceleration and yaw rate -> FRD body rates and normalised thrust.
 
-The policy (DESIGN.md §1) commands every 0.1 s a kinematic acceleration in the heading frame (yaw-only FLU)
+The policy (docs/architecture.md) commands every 0.1 s a kinematic acceleration in the heading frame (yaw-only FLU)
 and an ENU yaw rate, as its training kinematics (paper Eq. 3) integrate them. The autopilot wants body rates
 and a collective thrust at 50-100 Hz (SET_ATTITUDE_TARGET; the flight loop sends them as an attitude target,
 `attitude_target.py`, or as rates with type_mask 128). In the paper the Agilicious

@@ -11,7 +11,7 @@ from mavrl_deploy.mavlink.wire import mavlink
 
 
 class Px4Dialect:
-    """PX4: OFFBOARD, DO_SET_MODE(1, main, sub), thrust is normalised thrust 0..1 (PX4_BEHAVIOUR.md)."""
+    """PX4: OFFBOARD, DO_SET_MODE(1, main, sub), thrust is normalised thrust 0..1 (docs/px4.md)."""
 
     name = "px4"
     companion_mode = "OFFBOARD"
@@ -31,7 +31,7 @@ class Px4Dialect:
 class ArduPilotDialect:
     """ArduCopter: GUIDED or GUIDED_NOGPS, DO_SET_MODE(1, number). SET_ATTITUDE_TARGET.thrust is a
     climb rate (0.5 = hold, 1 = WPNAV_SPEED_UP up, 0 = WPNAV_SPEED_DN down) unless GUID_OPTIONS bit 3
-    makes it thrust (DESIGN.md §5; ArduCopter mode_guided)."""
+    makes it thrust (ArduCopter mode_guided; docs/px4.md)."""
 
     name = "ardupilot"
     hold_mode = "BRAKE"

@@ -8,7 +8,7 @@ Contract for the flight loop:
   messages (when signing is on), messages from other system ids and read errors are counted in
   `stats`.
 - `send_attitude_thrust()` / `send_rate_thrust()` / `send_position_target()` stream setpoints; PX4 needs them at >= 2 Hz
-  (COM_OF_LOSS_T = 1 s, PX4_BEHAVIOUR.md), ArduPilot within GUID_TIMEOUT (3 s). They never raise and
+  (COM_OF_LOSS_T = 1 s, docs/px4.md), ArduPilot within GUID_TIMEOUT (3 s). They never raise and
   never transmit a non-finite number.
 - `set_mode()` / `arm()` / `disarm()` block until COMMAND_ACK (calling `on_wait` meanwhile, so the
   caller keeps streaming setpoints) and raise `CommandRejected` / `CommandTimeout` naming the
@@ -42,7 +42,7 @@ from mavrl_deploy.records import RateThrustCommand
 
 # A flood of messages (or random bytes) must not hold the flight loop inside poll().
 MAX_MESSAGES_PER_POLL = 2000
-# Streams PX4's companion link sends that Telemetry does not read (HIGHRES_IMU ~45 Hz, PX4_BEHAVIOUR.md; ALTITUDE and
+# Streams PX4's companion link sends that Telemetry does not read (HIGHRES_IMU ~45 Hz, docs/px4.md; ALTITUDE and
 # ATTITUDE_TARGET, 10 Hz from mavrl sim): each costs the loop a full pymavlink decode. Not GLOBAL_POSITION_INT or VFR_HUD, which a
 # ground station sharing a router's endpoint would miss on its map and HUD.
 UNREAD_STREAMS = (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ALTITUDE,

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from mavrl_deploy.mavlink.wire import mavutil
 
 # PX4 custom_mode packs main mode in bits 16-23 and sub mode in bits 24-31 (px4_custom_mode.h;
-# PX4_BEHAVIOUR.md). Names as PX4 and QGroundControl print them.
+# docs/px4.md). Names as PX4 and QGroundControl print them.
 PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED",
                   8: "RATTITUDE", 9: "SIMPLE", 10: "TERMINATION"}
 PX4_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND", 8: "FOLLOW_TARGET",

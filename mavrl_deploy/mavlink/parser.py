@@ -15,7 +15,7 @@ from mavrl_deploy.mavlink.telemetry import LinkStats, Telemetry
 from mavrl_deploy.mavlink.wire import mavlink
 
 # Keep the last STATUSTEXTs to explain a rejected command (ArduPilot sends them to every link;
-# PX4 only to links that heard a GCS heartbeat, PX4_BEHAVIOUR.md).
+# PX4 only to links that heard a GCS heartbeat, docs/px4.md).
 STATUSTEXT_KEEP = 16
 
 NAN3 = np.full(3, np.nan)
@@ -185,7 +185,7 @@ class TelemetryParser:
 
     def _on_odometry(self, msg, recv_t_s: float) -> bool:
         # Only the reset counter: position and velocity come from LOCAL_POSITION_NED (both dialects
-        # send it), and PX4's ODOMETRY velocity frame depends on frame_id (PX4_BEHAVIOUR.md).
+        # send it), and PX4's ODOMETRY velocity frame depends on frame_id (docs/px4.md).
         counter = int(getattr(msg, "reset_counter", -1))
         if counter == self._reset_counter:
             return False
