@@ -11,7 +11,7 @@ next step (one tick of latency), what the sim sent during a step reaches the dae
 `fly_faulted()` is `mavrl_deploy.dryrun.fly_lockstep` with the relay in the middle and a `SafeStateWatch`: after
 `inject` first fires, it records when the vehicle (the sim's true state) is first hovering (armed, horizontal
 speed below safety.brake_speed_m_s) and first landed (disarmed on the ground). Tests print those times as
-`fault_time_to_safe_s[NAME]=...` lines (README "Fault handling" quotes them; run with `pytest -s`).
+`fault_time_to_safe_s[NAME]=...` lines (docs/faults.md quotes them; run with `pytest -s`).
 """
 
 from __future__ import annotations
