@@ -143,7 +143,8 @@ class MavlinkConfig:
                                  "(ATTITUDE once ATTITUDE_QUATERNION arrives, HIGHRES_IMU, ALTITUDE, ATTITUDE_TARGET): "
                                  "46% fewer messages to decode; their default rates come back when mavrl exits. Leave "
                                  "it off when another program reads this same link (a MAVLink router's shared "
-                                 "endpoint). Off by default: in mavrl sim it also coarsens the telemetry grid, see docs/architecture.md")
+                                 "endpoint). Off by default: in mavrl sim it also coarsens"
+                                 " the telemetry grid (docs/architecture.md)")
     ardupilot_mode: str = spec("GUIDED", doc="ArduPilot companion mode", choices=("GUIDED", "GUIDED_NOGPS"))
     ardupilot_thrust: str = spec("climb_rate", doc="how ArduPilot reads SET_ATTITUDE_TARGET.thrust: climb_rate "
                                  "(0.5 = hold, the default) or thrust (GUID_OPTIONS bit 3 set)",
