@@ -2,6 +2,7 @@
 and `mavrl service install|uninstall --root DIR` stages the unit, /etc/mavrl/drone.toml and mavrl.env, printing
 (not running) the system commands."""
 
+import re
 import shutil
 import stat
 import subprocess
@@ -101,3 +102,92 @@ def test_install_refuses_a_bad_config(tmp_path, capsys):
     assert main(["service", "install", "--root", str(tmp_path / "r"), "--config", str(bad), "--goal", "0", "0", "2"]) == 1
     assert "airframe.mass_kg" in capsys.readouterr().err
     assert not (tmp_path / "r/etc/systemd/system/mavrl-flight.service").exists()
+
+
+# --- hardening: the unit's exposure, the service user, the goal, re-installing over the installed file ----------------
+
+def _security_score(unit: Path) -> float | None:
+    """systemd-analyze security's overall exposure of a unit file, or None where this systemd cannot score a file."""
+    res = subprocess.run([SYSTEMD_ANALYZE, "security", "--offline=yes", "--no-pager", str(unit)], capture_output=True,
+                         text=True, timeout=60)
+    found = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", res.stdout + res.stderr)
+    return float(found.group(1)) if found else None
+
+
+@needs_analyze
+def test_unit_exposure_is_ok_in_systemd_analyze_security(tmp_path):
+    unit = tmp_path / "mavrl-flight.service"
+    unit.write_text(render_unit(template_path().read_text(), default_exec(), "mavrl"))
+    score = _security_score(unit)
+    if score is None:
+        pytest.skip("this systemd-analyze has no `security --offline=yes` (systemd 250 or newer scores unit files)")
+    assert score <= 3.5, f"systemd-analyze security: {score} (3.5 or lower is OK)"
+    # The score is the unit's: without the hardening block the same file scores worse.
+    bare = tmp_path / "bare" / "mavrl-flight.service"
+    bare.parent.mkdir()
+    keep = ("Type=", "NotifyAccess=", "ExecStart=", "User=", "Group=", "[", "Description=")
+    bare.write_text("\n".join(ln for ln in unit.read_text().splitlines() if ln.startswith(keep)) + "\n")
+    assert _security_score(bare) > 5.0
+
+
+def test_shipped_unit_has_the_hardening_settings():
+    text = template_path().read_text()
+    for line in ("ProtectClock=yes", "ProtectKernelLogs=yes", "RestrictNamespaces=yes", "SystemCallFilter=@system-service",
+                 "CapabilityBoundingSet=\n", "UMask=0027", "SystemCallArchitectures=native", "DevicePolicy=closed",
+                 "DeviceAllow=char-video4linux", "RestrictAddressFamilies=AF_UNIX AF_INET AF_INET6 AF_NETLINK"):
+        assert line in text, line
+
+
+@pytest.mark.parametrize("user", ["root"])
+def test_install_refuses_root_as_the_service_user(tmp_path, capsys, user):
+    root = tmp_path / "root"
+    assert main(["service", "install", "--root", str(root), "--user", user, "--goal", "0", "30", "2.5"]) == 1
+    err = capsys.readouterr().err
+    assert "--user root" in err and "must not run as root" in err
+    assert not (root / "etc/systemd/system/mavrl-flight.service").exists()
+    with pytest.raises(ServiceError, match="must not run as root"):
+        render_unit(template_path().read_text(), "/usr/bin/mavrl", "root")
+
+
+def test_a_user_with_uid_0_is_refused(monkeypatch):
+    import pwd
+
+    from mavrl_deploy.commands.service_cmd import check_service_user
+
+    real = pwd.getpwnam
+    monkeypatch.setattr(pwd, "getpwnam", lambda name: real("root") if name == "toor" else real(name))
+    with pytest.raises(ServiceError, match="'toor' has uid 0"):
+        check_service_user("toor")
+
+
+@pytest.mark.parametrize("goal", [["nan", "10", "2"], ["0", "inf", "2"], ["1e999", "0", "2"]])
+def test_install_refuses_a_goal_that_is_not_finite(tmp_path, goal):
+    root = tmp_path / "root"
+    res = subprocess.run([sys.executable, "-m", "mavrl_deploy.cli", "service", "install", "--root", str(root),
+                          "--goal", *goal], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2 and "Traceback" not in res.stderr, res.stderr
+    bad = next(g for g in goal if g not in ("0", "10", "2"))
+    assert "--goal" in res.stderr and repr(bad) in res.stderr, res.stderr
+    assert not root.exists()
+    from mavrl_deploy.commands.service_cmd import install
+
+    with pytest.raises(ServiceError, match="three finite numbers"):
+        install(root, "mavrl", None, Path(sys.executable), False, (float("nan"), 0.0, 2.0))
+    assert not root.exists()
+
+
+def test_goal_is_written_exactly(tmp_path, capsys):
+    root = tmp_path / "root"
+    assert main(["service", "install", "--root", str(root), "--goal", "0.123456789", "-30.5", "1e-07"]) == 0
+    env = (root / "etc/mavrl/mavrl.env").read_text()
+    assert 'MAVRL_GOAL="0.123456789 -30.5 1e-07"' in env, env
+
+
+def test_force_with_the_installed_file_as_config_keeps_it(tmp_path, capsys):
+    root = tmp_path / "root"
+    assert main(["service", "install", "--root", str(root), "--goal", "0", "30", "2.5"]) == 0
+    installed = root / "etc/mavrl/drone.toml"
+    before = installed.read_bytes()
+    assert main(["service", "install", "--root", str(root), "--force", "--config", str(installed)]) == 0
+    assert "it is the --config given" in capsys.readouterr().out
+    assert installed.read_bytes() == before

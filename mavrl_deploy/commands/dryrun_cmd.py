@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from mavrl_deploy.commands.argtypes import finite_float, positive_float
+
 DESCRIPTION = """\
 Start the simulated drone (`mavrl sim`) as its own process, fly the flight daemon's loop against it over
 MAVLink/UDP and the camera socket (exactly as `mavrl fly` flies hardware), from take-off to the goal to
@@ -21,13 +23,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--world", default="0", metavar="SEED_OR_FILE",
                    help="an integer seed for a generated forest or a world JSON file (default 0)")
-    p.add_argument("--goal", nargs=3, type=float, default=None, metavar=("E", "N", "U"),
+    p.add_argument("--goal", nargs=3, type=finite_float, default=None, metavar=("E", "N", "U"),
                    help="goal ENU metres (default: the world's goal)")
     p.add_argument("--model", default="models/default", metavar="DIR", help="model folder (default models/default)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default logs/dry-run-DATE-TIME)")
     p.add_argument("--config", default=None, metavar="FILE",
                    help="calibration file of the simulated drone (default calibration/sim.toml)")
-    p.add_argument("--max-flight-s", type=float, default=None, metavar="S",
+    p.add_argument("--max-flight-s", type=positive_float, default=None, metavar="S",
                    help="land after S seconds whatever happens (default mission_timeout_s + 60)")
     p.add_argument("--lockstep", action="store_true",
                    help="fly against the sim in this process, stepped while the loop waits (same loop, MAVLink over "

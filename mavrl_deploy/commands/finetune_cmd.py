@@ -6,6 +6,8 @@ import argparse
 import dataclasses
 import sys
 
+from mavrl_deploy.commands.argtypes import open_fraction, positive_float, positive_int
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -31,13 +33,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--skip-bad", action="store_true",
                    help="leave out unusable logs with a warning instead of stopping (at least 2 must remain)")
     p.add_argument("--preset", choices=("default", "tiny"), default="default", help="budgets (tiny: smoke tests)")
-    p.add_argument("--vae-minutes", type=float, default=None, help="stage 1 wall-clock budget")
-    p.add_argument("--memory-minutes", type=float, default=None, help="stage 2 wall-clock budget")
-    p.add_argument("--vae-batches", type=int, default=None,
+    p.add_argument("--vae-minutes", type=positive_float, default=None, help="stage 1 wall-clock budget")
+    p.add_argument("--memory-minutes", type=positive_float, default=None, help="stage 2 wall-clock budget")
+    p.add_argument("--vae-batches", type=positive_int, default=None,
                    help="stage 1 batch budget (default 1200; whichever of batches and minutes ends first stops it: "
                         "give batches and generous minutes for a result that does not depend on the machine's load)")
-    p.add_argument("--memory-batches", type=int, default=None, help="stage 2 batch budget (default 600)")
-    p.add_argument("--held-out-fraction", type=float, default=None, help="share of the flights held out (default 0.2)")
+    p.add_argument("--memory-batches", type=positive_int, default=None, help="stage 2 batch budget (default 600)")
+    p.add_argument("--held-out-fraction", type=open_fraction, default=None, help="share of the flights held out (default 0.2)")
     p.add_argument("--seed", type=int, default=None, help="seed of batch sampling")
     p.add_argument("--fused", choices=("auto", "always", "never"), default="auto",
                    help="export: keep the fused step.onnx (auto = only if it measured faster), as `mavrl export`")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from mavrl_deploy.commands.argtypes import finite_float
+
 DESCRIPTION = """\
 Fly one mission: preflight checks, arm in the companion mode (PX4 OFFBOARD / ArduPilot GUIDED), take off
 to [flight] mission_altitude_m, let the policy fly to the goal (E N U metres in the autopilot's local ENU
@@ -22,7 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fly", help="fly a mission with the flight daemon (hardware or any MAVLink endpoint)",
                        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", required=True, metavar="FILE", help="the drone's calibration file (TOML)")
-    p.add_argument("--goal", required=True, nargs=3, type=float, metavar=("E", "N", "U"),
+    p.add_argument("--goal", required=True, nargs=3, type=finite_float, metavar=("E", "N", "U"),
                    help="goal in the autopilot's local ENU frame, metres (U = altitude above the local origin)")
     p.add_argument("--log-dir", default=None, metavar="DIR", help="flight log folder (default [logging] directory)")
     p.add_argument("--mavlink", default=None, metavar="URL", help="override [mavlink] url, e.g. udpin:127.0.0.1:14540")

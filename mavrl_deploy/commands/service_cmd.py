@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from mavrl_deploy.commands.argtypes import finite_float
+
 UNIT_NAME = "mavrl-flight.service"
 # `mavrl fly` needs --goal; the unit reads it from /etc/mavrl/mavrl.env (EnvironmentFile=). Unbraced $VAR in
 # ExecStart splits on whitespace (systemd.service(5) "Command lines"), so MAVRL_GOAL="E N U" gives three arguments.
@@ -40,7 +42,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                                           "(default calibration/example-5inch.toml)")
             c.add_argument("--exec", dest="exec_path", default=None,
                            help="the mavrl executable for ExecStart (default: the one next to this Python)")
-            c.add_argument("--goal", nargs=3, type=float, metavar=("E", "N", "U"), default=None,
+            c.add_argument("--goal", nargs=3, type=finite_float, metavar=("E", "N", "U"), default=None,
                            help="mission goal (local ENU, m) written to /etc/mavrl/mavrl.env as MAVRL_GOAL; needed "
                                 "unless that file already sets it")
             c.add_argument("--force", action="store_true", help="overwrite an existing /etc/mavrl/drone.toml")
@@ -73,6 +75,7 @@ def render_unit(template: str, exec_path: str | Path, user: str) -> str:
     exec_path = str(exec_path)
     if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,31}", user):
         raise ServiceError(f"--user {user!r}: expected a plain user name (letters, digits, _ . -)")
+    check_service_user(user)
     if not os.path.isabs(exec_path) or any(c.isspace() for c in exec_path):
         raise ServiceError(f"ExecStart program {exec_path!r}: expected an absolute path without spaces")
     out, found = [], False
@@ -91,6 +94,39 @@ def render_unit(template: str, exec_path: str | Path, user: str) -> str:
     if not found:
         raise ServiceError(f"{template_path()}: no ExecStart= line in the unit template")
     return "\n".join(out) + "\n"
+
+
+def check_service_user(user: str) -> None:
+    """The daemon never runs as root: a flaw in its MAVLink, camera or config parsing would own the drone's computer."""
+    import pwd
+
+    if user == "root":
+        raise ServiceError("--user root: the flight daemon must not run as root; use an unprivileged user "
+                           "(default mavrl, created if missing)")
+    try:
+        uid = pwd.getpwnam(user).pw_uid
+    except KeyError:
+        return      # created by useradd --system at install
+    if uid == 0:
+        raise ServiceError(f"--user {user!r} has uid 0 (root); use an unprivileged user")
+
+
+def format_goal(goal: tuple[float, float, float]) -> str:
+    """E N U as `mavrl fly --goal` reads them back exactly (shortest round-trip form, no rounding: 30, 2.5,
+    0.123456789); NaN/inf refused."""
+    import math
+
+    values = [float(g) for g in goal]
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise ServiceError(f"--goal {' '.join(map(str, goal))}: expected three finite numbers E N U (metres)")
+    return " ".join(r[:-2] if (r := repr(v)).endswith(".0") else r for v in values)
+
+
+def _write_atomically(path: Path, data: bytes, mode: int) -> None:
+    tmp = path.with_name(f".{path.name}.new")
+    tmp.write_bytes(data)
+    tmp.chmod(mode)
+    os.replace(tmp, path)
 
 
 def _under(root: Path, absolute: str) -> Path:
@@ -137,6 +173,7 @@ def install(root: Path | None, user: str, config: Path | None, exec_path: Path |
     tpl = template_path()
     if not tpl.is_file():
         raise ServiceError(f"{tpl}: unit template not found; run from a source install of mavrl")
+    goal_text = format_goal(goal) if goal is not None else None
     exe = exec_path or default_exec()
     unit = render_unit(tpl.read_text(encoding="utf-8"), exe, user)
     src_cfg = config or (CALIBRATION_DIR / "example-5inch.toml")
@@ -153,19 +190,18 @@ def install(root: Path | None, user: str, config: Path | None, exec_path: Path |
     etc.mkdir(parents=True, exist_ok=True)
     etc.chmod(0o750)
     dst = etc / "drone.toml"
-    if dst.exists() and not force:
+    if dst.exists() and os.path.samefile(dst, src_cfg):
+        print(f"kept {dst} (it is the --config given)")
+    elif dst.exists() and not force:
         print(f"kept {dst} (exists; --force overwrites it)")
     else:
-        shutil.copyfile(src_cfg, dst)
-        dst.chmod(0o640)
+        _write_atomically(dst, Path(src_cfg).read_bytes(), 0o640)
         print(f"wrote {dst} from {src_cfg}")
-    if goal is not None:
+    if goal_text is not None:
         kept = [ln for ln in env_path.read_text(encoding="utf-8").splitlines()
                 if not re.match(r"^\s*MAVRL_GOAL\s*=", ln)] if env_path.is_file() else []
-        env_path.write_text("\n".join(kept + [f'MAVRL_GOAL="{goal[0]:g} {goal[1]:g} {goal[2]:g}"']) + "\n",
-                            encoding="utf-8")
-        env_path.chmod(0o640)
-        print(f"wrote {env_path} (MAVRL_GOAL = {goal[0]:g} {goal[1]:g} {goal[2]:g})")
+        _write_atomically(env_path, ("\n".join(kept + [f'MAVRL_GOAL="{goal_text}"']) + "\n").encode(), 0o640)
+        print(f"wrote {env_path} (MAVRL_GOAL = {goal_text})")
     _run_or_print(install_commands(user), run=root is None)
     print(f"start it with: systemctl start {UNIT_NAME}; follow it with: journalctl -u {UNIT_NAME} -f")
     return 0

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from mavrl_deploy.commands.argtypes import positive_float
+
 DESCRIPTION = """\
 Run the simulated drone in real time: a PX4-like MAVLink 2 autopilot (quadrotor dynamics, arming,
 modes, OFFBOARD, failsafes) and a D435i-like depth camera stream over the world you give.
@@ -33,7 +35,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--world", required=True, metavar="SEED_OR_FILE",
                    help="an integer seed for a generated forest, or a world JSON file")
-    p.add_argument("--speed", type=float, default=1.0, metavar="X", help="sim speed in x real time (default 1)")
+    p.add_argument("--speed", type=positive_float, default=1.0, metavar="X", help="sim speed in x real time (default 1)")
     p.add_argument("--config", default=None, metavar="FILE",
                    help="calibration file of the simulated drone (default calibration/sim.toml)")
     p.add_argument("--listen", type=_hostport, default=("127.0.0.1", 14580), metavar="HOST:PORT",
@@ -47,7 +49,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     cam.add_argument("--no-camera", action="store_true", help="run the autopilot only")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing secret (32 bytes or 64 hex digits, mode 0600); default: no signing")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S",
                    help="stop after S seconds of wall time (default: run until Ctrl-C / SIGTERM)")
     p.set_defaults(func=_run)
 
