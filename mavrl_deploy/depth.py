@@ -217,6 +217,10 @@ def _check_depth(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, batched: bo
     name = "preprocess_depth_batch" if batched else "preprocess_depth"
     if d.dtype != np.uint16:
         raise ValueError(f"{name}: depth_mm dtype {d.dtype}; expected uint16 z16 (0 = no data)")
+    k = (intrinsics.width_px, intrinsics.height_px, intrinsics.fx_px, intrinsics.fy_px, intrinsics.cx_px,
+         intrinsics.cy_px)
+    if not (all(math.isfinite(v) for v in k) and min(k[:4]) > 0):
+        raise ValueError(f"{name}: intrinsics {k} are not finite with a positive size and focal length")
     if (batched and (d.ndim != 3 or d.shape[1:] != want)) or (not batched and d.shape != want):
         shape = f"(B, {want[0]}, {want[1]})" if batched else str(want)
         raise ValueError(f"{name}: depth_mm shape {d.shape}; expected {shape} from the intrinsics "

@@ -267,11 +267,14 @@ def resolve_model(model_dir: str | Path) -> Path:
 
 
 def load_policy_and_mpc(cfg: DroneConfig, model_dir: str | Path):
-    """(OnnxPolicy, AccelMpc): load and warm up the model, build (or load the cached) MPC."""
+    """(OnnxPolicy, AccelMpc): load and warm up the model, build (or load the cached) MPC; a model that does not fit
+    the config (model_fit.py: policy period, action scale, depth preprocessing) is a ModelConfigMismatch."""
+    from mavrl_deploy.model_fit import check_model_fits_config
     from mavrl_deploy.mpc import AccelMpc
     from mavrl_deploy.policy import OnnxPolicy
 
     policy = OnnxPolicy.load(resolve_model(model_dir), cfg.policy)
+    check_model_fits_config(policy.manifest, cfg, str(policy.model_dir))
     return policy, AccelMpc(cfg.airframe, cfg.mpc)
 
 
@@ -396,7 +399,7 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
     (out / "sim.pid").write_text(f"{proc.pid}\n")     # so whoever kills this process can stop the sim too
     try:
         link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{daemon_port}"), clock)
-        depth = SimCameraSource(camera, lambda: telemetry_boot_offset(link))
+        depth = SimCameraSource(camera, lambda: telemetry_boot_offset(link), clock)
         try:
             _wait_for_sim(proc, link, depth, sim_log)
         except BaseException:

@@ -76,8 +76,9 @@ from mavrl_deploy.clock import MonotonicClock
 from mavrl_deploy.config import DroneConfig, FlightConfig
 from mavrl_deploy.depth import ground_in_range
 from mavrl_deploy.estimator import Estimator, EstimatorNotReady
+from mavrl_deploy.model_fit import check_model_fits_config
 from mavrl_deploy.observation import compute_x_t_from_world_velocity
-from mavrl_deploy.records import PolicyAction, RateThrustCommand
+from mavrl_deploy.records import CameraIntrinsics, PolicyAction, RateThrustCommand
 from mavrl_deploy.safety import (
     COMMANDING,
     TERMINAL,
@@ -283,6 +284,9 @@ class FlightLoop:
         goal = np.asarray(goal_enu_m, dtype=float).reshape(-1)
         if goal.shape != (3,) or not np.all(np.isfinite(goal)):
             raise ValueError(f"FlightLoop: goal_enu_m = {goal_enu_m!r}; expected three finite numbers (E, N, U) in metres")
+        manifest = getattr(policy, "manifest", None)
+        if manifest is not None:     # the model flown must be the one trained for this config (model_fit.py)
+            check_model_fits_config(manifest, cfg, str(getattr(policy, "model_dir", "model")))
         self.cfg = cfg
         self.link = link
         self.depth = depth_source
@@ -299,6 +303,10 @@ class FlightLoop:
         self.estimator = Estimator(cfg.estimator)
         self.stats = LoopStats()
         self._depth_spec = policy.depth_spec
+        # every frame's size and intrinsics must be the configured camera's (RealSense decimation divides them)
+        decimated = cfg.camera.model == "d435i" and cfg.realsense.decimation
+        self._camera_expected = (CameraIntrinsics.from_config(cfg.camera),
+                                 (cfg.realsense.decimation_magnitude,) if decimated else (1,))
         self._real_time = isinstance(clock, MonotonicClock)
         # between ticks the loop waits on the link's descriptor (_idle_until); a virtual clock just jumps
         self._link_fd = link.fileno() if self._real_time and hasattr(link, "fileno") else None
@@ -310,7 +318,7 @@ class FlightLoop:
         self._next_tick_s = math.inf        # when run() starts the next tick (monotonic s; inf: unknown)
         if hasattr(log_writer, "yield_to"):
             log_writer.yield_to(self.gate)
-        self._depth = DepthWorker(depth_source, self._depth_spec, threaded=threaded, gate=self.gate,
+        self._depth = DepthWorker(depth_source, self._depth_spec, threaded=threaded, gate=self.gate, clock=clock,
                                   camera_rotation=self._camera_rotation if cfg.policy.gravity_align else None,
                                   encode=getattr(policy, "encode", None) if hasattr(policy, "step_encoded") else None)
         self._frame = None
@@ -417,11 +425,11 @@ class FlightLoop:
             # brakes, to see it healthy again).
             cam = self.cfg.camera
             frac = self.cfg.safety.depth_min_valid_fraction if self.phase in (Phase.AVOID, Phase.BRAKE) else 0.0
-            problem = depth_frame_problem(frame, cam.depth_min_m, cam.depth_max_m, frac)
+            problem = depth_frame_problem(frame, cam.depth_min_m, cam.depth_max_m, frac, *self._camera_expected)
             # Nose up in open space the ground leaves the range and "no data" is the truth, not a fault (the
             # geometry is asked only about a frame short of valid pixels: most frames are not).
             if problem is not None and frac > 0.0 and tm is not None \
-                    and depth_frame_problem(frame, cam.depth_min_m, cam.depth_max_m, 0.0) is None \
+                    and depth_frame_problem(frame, cam.depth_min_m, cam.depth_max_m, 0.0, *self._camera_expected) is None \
                     and not ground_in_range(tm.pos_enu_m, tm.q_enu_flu, cam):
                 problem = None
             if problem is not None and self._depth_problem is None:     # once per bad spell, not per frame
@@ -528,7 +536,10 @@ class FlightLoop:
         """Exposure time of the newest depth the policy can fly on (preprocessed by the worker): a camera that
         stops, or a worker that falls behind (starved of CPU, waiting for the attitude), is stale depth alike."""
         prepared = self._depth.prepared()
-        return None if prepared is None else prepared.frame.stamp_s
+        if prepared is None:
+            return None
+        f = prepared.frame      # aged by its arrival as well: a stamp can claim a freshness the arrival refutes
+        return min(f.stamp_s, f.arrival_s) if math.isfinite(f.arrival_s) else f.stamp_s
 
     def _camera_rotation(self, t_s: float, wait: bool):
         """q_enu_cam of the camera's optical frame at t_s from the telemetry attitudes (the depth worker's thread)."""

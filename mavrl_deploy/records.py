@@ -57,6 +57,7 @@ class DepthFrame:
     stamp_s: float                # exposure time on the flight clock
     seq: int                      # frame sequence number; gaps reveal drops
     intrinsics: CameraIntrinsics
+    arrival_s: float = math.nan   # when it reached us on the flight clock (sensors/stamps.py); nan: not yet known
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,10 @@ Failsafes, checked every step in this order (the first that fires wins):
 | non-finite MPC output, or the MPC solver      | BRAKE with the autopilot's position control, LAND    |
 | failing tick after tick (`mpc_problem`)       | after brake_timeout_s                                |
 | depth frame unusable (avoid): not uint16 z16  | BRAKE; resume after brake_recover_s of good frames,  |
-| of its intrinsics' size, or fewer than        | LAND after brake_timeout_s (and no take-off: a       |
-| depth_min_valid_fraction pixels in range      | preflight check)                                     |
+| of its intrinsics' size, empty, intrinsics    | LAND after brake_timeout_s (and no take-off: a       |
+| not finite or not the configured [camera]'s,  | preflight check)                                     |
+| or fewer than depth_min_valid_fraction pixels |                                                      |
+| in range                                      |                                                      |
 | non-finite policy output (avoid)              | BRAKE                                                |
 | the autopilot's local frame jumped (an EKF    | everything held in that frame (goal, fence origin,   |
 | reset: `frame_shift_enu_m`)                   | hold points) moves with it; BRAKE in avoid/take-off, |
@@ -171,11 +173,43 @@ def _frozen(values) -> np.ndarray:
 DEPTH_SAMPLE_STRIDE = 4
 
 
-def depth_frame_problem(frame, depth_min_m: float, depth_max_m: float, min_valid_fraction: float) -> str | None:
+# A frame's intrinsics may differ this much from the configured camera's (relative focal length; principal point
+# as a fraction of the image size): a unit's own calibration against a template, not another mode or camera.
+INTRINSICS_TOLERANCE = 0.05
+
+
+def _intrinsics_problem(intr, expected, scales: tuple[int, ...]) -> str | None:
+    """Why a frame's intrinsics are not the configured camera's (at one of the decimation `scales`), or None."""
+    k = (intr.width_px, intr.height_px, intr.fx_px, intr.fy_px, intr.cx_px, intr.cy_px)
+    if not all(isinstance(v, (int, float, np.integer, np.floating)) and math.isfinite(v) for v in k):
+        return f"intrinsics {k} are not all finite numbers"
+    if min(intr.width_px, intr.height_px, intr.fx_px, intr.fy_px) <= 0:
+        return f"intrinsics {k} have a non-positive size or focal length"
+    if expected is None:
+        return None
+    tol = INTRINSICS_TOLERANCE
+    for m in scales:
+        if (abs(intr.width_px * m - expected.width_px) <= 4 * m and abs(intr.height_px * m - expected.height_px) <= 4 * m
+                and abs(intr.fx_px * m - expected.fx_px) <= tol * expected.fx_px
+                and abs(intr.fy_px * m - expected.fy_px) <= tol * expected.fy_px
+                and abs(intr.cx_px * m - expected.cx_px) <= tol * expected.width_px
+                and abs(intr.cy_px * m - expected.cy_px) <= tol * expected.height_px):
+            return None
+    at = "" if scales == (1,) else f" (or decimated by {', '.join(str(m) for m in scales if m != 1)})"
+    return (f"{intr.width_px}x{intr.height_px} fx {intr.fx_px:.6g} fy {intr.fy_px:.6g} cx {intr.cx_px:.6g} "
+            f"cy {intr.cy_px:.6g} is not the configured [camera] {expected.width_px}x{expected.height_px} fx "
+            f"{expected.fx_px:.6g} fy {expected.fy_px:.6g} cx {expected.cx_px:.6g} cy {expected.cy_px:.6g}{at}")
+
+
+def depth_frame_problem(frame, depth_min_m: float, depth_max_m: float, min_valid_fraction: float,
+                        expected=None, scales: tuple[int, ...] = (1,)) -> str | None:
     """Why a DepthFrame cannot be flown on, or None if it can.
 
-    Unusable: depth_mm not a uint16 z16 image (a float stream, NaN or not), not of its intrinsics' size, or
-    fewer than min_valid_fraction of its (sampled) pixels hold a depth within [depth_min_m, depth_max_m].
+    Unusable: depth_mm not a 2-D uint16 z16 image (a float stream, NaN or not), intrinsics that are not finite
+    and positive, an image not of its intrinsics' size or empty, intrinsics that are not the configured
+    camera's (`expected`, a CameraIntrinsics, at one of the decimation factors `scales`; within
+    INTRINSICS_TOLERANCE), or fewer than min_valid_fraction of its (sampled) pixels holding a depth within
+    [depth_min_m, depth_max_m].
     Why the last: the network reads "no data" as far (depth.py's invalid = "far"), so a camera that returns
     all zeros (unplugged emitter, blinded, firmware fault) or only out-of-range values (a covered lens) would
     look like open space; a working D435i near the ground always sees some ground within range.
@@ -190,10 +224,22 @@ def depth_frame_problem(frame, depth_min_m: float, depth_max_m: float, min_valid
             n = int(np.count_nonzero(~np.isfinite(d)))
             bad = f" with {n} non-finite pixels" if n else ""
         return f"frame {seq}: depth is {d.dtype}{bad}; expected uint16 z16 millimetres (0 = no data)"
-    intr = frame.intrinsics
+    if d.ndim != 2:
+        return f"frame {seq}: depth image {d.shape} is not 2-D"
+    intr = getattr(frame, "intrinsics", None)
+    if intr is None or not all(hasattr(intr, a) for a in ("width_px", "height_px", "fx_px", "fy_px", "cx_px", "cy_px")):
+        return f"frame {seq}: no camera intrinsics"
+    problem = _intrinsics_problem(intr, None, scales)
+    if problem is not None:
+        return f"frame {seq}: {problem}"
     want = (intr.height_px, intr.width_px)
     if d.shape != want:
         return f"frame {seq}: depth image {d.shape}; expected {want} from its intrinsics"
+    if d.size == 0:
+        return f"frame {seq}: depth image {d.shape} is empty"
+    problem = _intrinsics_problem(intr, expected, scales)
+    if problem is not None:
+        return f"frame {seq}: {problem}"
     if min_valid_fraction <= 0.0:
         return None
     sample = d[::DEPTH_SAMPLE_STRIDE, ::DEPTH_SAMPLE_STRIDE]

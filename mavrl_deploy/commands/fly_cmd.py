@@ -64,6 +64,7 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.manifest import ManifestError
     from mavrl_deploy.mavlink.errors import MavlinkError
     from mavrl_deploy.mavlink.link import MavlinkLink
+    from mavrl_deploy.model_fit import check_model_fits_config
     from mavrl_deploy.mpc import AccelMpc
     from mavrl_deploy.policy import OnnxPolicy
     from mavrl_deploy.safety import Phase
@@ -79,7 +80,8 @@ def _run(args: argparse.Namespace) -> int:
     notifier.status("loading the model and the MPC")
     try:
         policy = OnnxPolicy.load(args.model or cfg.policy.model_dir, cfg.policy)
-    except (ManifestError, OSError) as exc:
+        check_model_fits_config(policy.manifest, cfg, str(policy.model_dir))
+    except (ManifestError, OSError) as exc:   # a model that does not fit the config is a ManifestError too
         print(f"mavrl fly: cannot load the model: {exc}", file=sys.stderr)
         return 1
     mpc = AccelMpc(cfg.airframe, cfg.mpc)

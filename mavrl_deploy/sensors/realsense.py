@@ -13,7 +13,10 @@ Intrinsics come from the stream profile of the processed frame (decimation chang
 
 Time: the camera stamps frames on its own hardware clock (ms); `HardwareClockMap` maps them to the flight
 clock by the minimum of (arrival on the flight clock - hardware stamp) over a window, i.e. the offset of the
-least-delayed frame, minus the configured fixed latency. The map is reset when the camera reconnects.
+least-delayed frame, minus the configured fixed latency. The map is reset when the camera reconnects. A
+hardware stamp that is not finite never enters the map (one NaN would hold its minimum for good), and the
+mapped stamp goes through sensors/stamps.py (finite, increasing, clamped to the arrival): a refused frame is
+counted (`stats.stamp_rejects`) and not published.
 
 USB drop: when no frame arrives for `frame_timeout_s`, or the SDK raises, the sensor is closed and the device
 is re-found by serial every `reconnect_period_s` (a fresh rs.context each time, as librealsense needs to see
@@ -36,6 +39,7 @@ import numpy as np
 from mavrl_deploy.clock import Clock
 from mavrl_deploy.config import CameraConfig, RealsenseConfig
 from mavrl_deploy.records import CameraIntrinsics, DepthFrame
+from mavrl_deploy.sensors.stamps import StampCheck
 
 # librealsense's recommended post-processing order (rs-post-processing example, "Depth Post-Processing for
 # Intel RealSense D400 Depth Cameras" white paper).
@@ -116,6 +120,9 @@ class HardwareClockMap:
         self._last_hw = -math.inf
 
     def map(self, hardware_s: float, arrival_s: float) -> float:
+        """The flight-clock stamp of a frame; ValueError for a stamp or arrival that is not finite."""
+        if not (math.isfinite(hardware_s) and math.isfinite(arrival_s)):
+            raise ValueError(f"hardware stamp {hardware_s} s / arrival {arrival_s} s is not finite")
         if hardware_s < self._last_hw:
             self.reset()
         self._last_hw = hardware_s
@@ -201,6 +208,7 @@ class RealsenseStats:
     connects: int = 0          # successful opens (1 + reconnects)
     drops: int = 0             # times the camera was lost
     errors: int = 0            # SDK errors caught in the worker
+    stamp_rejects: int = 0     # frames refused for their stamp (sensors/stamps.py)
     last_error: str = ""
 
 
@@ -222,6 +230,7 @@ class RealsenseSource:
         self.chain = build_filter_chain(cfg)
         self.stats = RealsenseStats()
         self._clock_map = HardwareClockMap(cfg.clock_window_s, cfg.latency_s)
+        self._stamps = StampCheck()
         self._latest: DepthFrame | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -328,6 +337,10 @@ class RealsenseSource:
         self.stats.errors += 1
         self.stats.last_error = f"{where}: {exc}"
 
+    def _refuse(self, seq: int, why: str) -> None:
+        self.stats.stamp_rejects += 1
+        self.stats.last_error = f"frame {seq} refused: {why}"
+
     def _publish(self, frame, arrival_s: float) -> None:
         depth = apply_filter_chain(frame, self.chain)
         raw = np.asanyarray(depth.get_data())
@@ -339,9 +352,17 @@ class RealsenseSource:
         # The device counter restarts with the device: offset it past the last seq of the previous connection.
         seq = max(self._seq_base + int(frame.get_frame_number()), self._next_seq)
         self._next_seq = seq + 1
-        stamp = self._clock_map.map(float(frame.get_timestamp()) * 1e-3, arrival_s)
+        try:
+            stamp = self._clock_map.map(float(frame.get_timestamp()) * 1e-3, arrival_s)
+        except ValueError as exc:
+            self._refuse(seq, str(exc))
+            return
+        verdict = self._stamps.check(stamp, arrival_s)
+        if not verdict.accepted:
+            self._refuse(seq, verdict.problem)
+            return
         intr = _intrinsics(depth.get_profile()) if self.chain else self.intrinsics
-        out = DepthFrame(depth_mm, stamp, seq, intr)
+        out = DepthFrame(depth_mm, verdict.stamp_s, seq, intr, arrival_s)
         with self._lock:
             self._latest = out
         self.stats.frames += 1

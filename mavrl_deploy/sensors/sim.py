@@ -6,6 +6,8 @@ with the offset the telemetry already measured: Telemetry.t_s (flight clock) - T
 (autopilot boot clock) of the newest kinematic sample, from the link's BootClockMap. Until the first
 telemetry sample the offset is unknown and `latest()` returns None (no frame can be aged yet).
 In lockstep (`sim_bridge.lockstep.LockstepSim`) the sim clock is the flight clock, so frames pass as they are.
+A mapped stamp that is not finite, not increasing, or (with a `clock`) after the frame's arrival is refused
+(sensors/stamps.py): `latest()` keeps returning the previous frame, which then ages into stale depth.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from collections.abc import Callable
 from dataclasses import replace
 
 from mavrl_deploy.records import DepthFrame
+from mavrl_deploy.sensors.stamps import StampCheck
 
 
 def telemetry_boot_offset(link) -> float | None:
@@ -29,15 +32,19 @@ class SimCameraSource:
     """`DepthSource` over the `mavrl sim` camera socket (unix:PATH or tcp:HOST:PORT), stamps mapped to the flight clock.
 
     `boot_offset()` returns flight clock - sim boot clock (e.g. `lambda: telemetry_boot_offset(link)`);
-    the offset is frozen per frame, so a frame keeps one stamp however often it is asked for.
+    the offset is frozen per frame, so a frame keeps one stamp however often it is asked for. `clock` (the
+    flight clock) gives each frame its arrival time, which its stamp may not exceed.
     """
 
-    def __init__(self, address: str, boot_offset: Callable[[], float | None]) -> None:
+    def __init__(self, address: str, boot_offset: Callable[[], float | None], clock=None) -> None:
         from sim_bridge.camera_stream import SimCameraClient
 
         self.address = address
         self._client = SimCameraClient(address)
         self._boot_offset = boot_offset
+        self._clock = clock
+        self.stamps = StampCheck()
+        self.stamp_problem: str | None = None     # why the newest refused frame was refused
         self._raw: DepthFrame | None = None
         self._mapped: DepthFrame | None = None
 
@@ -58,7 +65,13 @@ class SimCameraSource:
             if offset is None:
                 return self._mapped
             self._raw = raw
-            self._mapped = replace(raw, stamp_s=raw.stamp_s + offset)
+            arrival = self._clock.now() if self._clock is not None else None
+            verdict = self.stamps.check(raw.stamp_s + offset, arrival)
+            if not verdict.accepted:
+                self.stamp_problem = f"frame {raw.seq}: {verdict.problem}"
+                return self._mapped
+            self.stamp_problem = None
+            self._mapped = replace(raw, stamp_s=verdict.stamp_s, arrival_s=math.nan if arrival is None else arrival)
         return self._mapped
 
     def close(self) -> None:

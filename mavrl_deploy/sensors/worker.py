@@ -19,7 +19,9 @@ ATTITUDE_WAIT_FRAMES newer frames, then is prepared with the newest attitude kno
 such a source: the loop adds every telemetry attitude, the worker interpolates between the two around
 the stamp.
 A source whose `latest()` raises is treated as a camera that stopped: frames stop getting newer, which
-the supervisor handles as stale depth; the error is logged once per kind.
+the supervisor handles as stale depth; the error is logged once per kind. Every new frame's stamp is checked
+(sensors/stamps.py: finite, increasing, clamped to its arrival on `clock`, the flight clock) before anything
+else sees it; a refused frame is never published (counted in `stamp_rejects`, its reason in `stamp_problem`).
 """
 
 from __future__ import annotations
@@ -28,15 +30,17 @@ import bisect
 import collections
 import functools
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from mavrl_deploy.frames import quat_normalize
 from mavrl_deploy.records import DepthFrame
+from mavrl_deploy.sensors.stamps import StampCheck
 from mavrl_deploy.thread_priority import background_this_thread
 
 log = logging.getLogger(__name__)
@@ -117,8 +121,10 @@ class DepthWorker:
 
     def __init__(self, source, spec, *, threaded: bool = True, preprocess: bool = True, poll_s: float = POLL_S,
                  camera_rotation: Callable[[float, bool], np.ndarray | None] | None = None, gate=None,
-                 encode: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
-        """camera_rotation(stamp_s, wait) -> q_enu_cam (optical frame -> ENU) or None: re-level every frame.
+                 encode: Callable[[np.ndarray], np.ndarray] | None = None, clock=None) -> None:
+        """clock: the flight clock; a frame's arrival is its time when first seen (without one, the source's
+        arrival_s where it sets one): stamps are clamped to it (sensors/stamps.py).
+        camera_rotation(stamp_s, wait) -> q_enu_cam (optical frame -> ENU) or None: re-level every frame.
         gate: the flight loop's tick_gate.TickGate; the thread prepares a frame only in a slack long enough.
         encode(image_u8) -> z_vae (policy.OnnxPolicy.encode): run on every prepared image, so the loop's policy
         step only steps the memory (step_encoded)."""
@@ -136,6 +142,11 @@ class DepthWorker:
         self.errors = 0                 # frames that could not be preprocessed
         self.prep_ms: collections.deque = collections.deque(maxlen=MAX_SAMPLES)   # preparation time of each frame
         self._stage_ms = {stage: collections.deque(maxlen=PREP_HISTORY) for stage in STAGES}
+        self.clock = clock
+        self._stamps = StampCheck()
+        self.stamp_rejects = 0          # new frames refused for their stamp (or for not being a DepthFrame)
+        self.stamp_problem: str | None = None   # why the newest refused frame was refused
+        self._src_frame = None          # the source's newest object (self._raw is its checked copy)
         self._raw: DepthFrame | None = None
         self._prepared: PreparedDepth | None = None
         self._source_error: str | None = None
@@ -206,14 +217,18 @@ class DepthWorker:
     def _poll_once(self, threaded: bool = False) -> bool:
         """True when a new frame was taken (and prepared); threaded: in the worker's thread (the gate applies)."""
         try:
-            frame = self.source.latest()
+            got = self.source.latest()
         except Exception as exc:  # a broken driver: the frames stop getting newer (stale depth), the loop goes on
             text = f"{type(exc).__name__}: {exc}"
             if text != self._source_error:
                 self._source_error = text
                 log.warning("depth worker: the depth source failed: %s", text)
-            frame = self._raw
-        if frame is not None and frame is not self._raw:
+            got = self._src_frame
+        frame = None
+        if got is not None and got is not self._src_frame:
+            self._src_frame = got
+            frame = self._checked(got)
+        if frame is not None:
             self._raw = frame
             self.frames += 1
             if self.preprocess:
@@ -231,6 +246,27 @@ class DepthWorker:
         self._prepared = self._prepare(self._pending, q_cam, gated=threaded and self.gate is not None)
         self._pending = None
         return True
+
+    def _checked(self, frame) -> DepthFrame | None:
+        """The new frame with its stamp checked and clamped to its arrival (sensors/stamps.py), or None: refused."""
+        if not isinstance(frame, DepthFrame):
+            verdict_problem = f"the source returned a {type(frame).__name__}, not a DepthFrame"
+            arrival, verdict = math.nan, None
+        else:
+            arrival = self.clock.now() if self.clock is not None else frame.arrival_s
+            verdict = self._stamps.check(frame.stamp_s, arrival if math.isfinite(arrival) else None)
+            verdict_problem = verdict.problem
+        if verdict is None or not verdict.accepted:
+            self.stamp_rejects += 1
+            seq = getattr(frame, "seq", "?")
+            if self.stamp_problem is None:       # once per spell of refused frames, not per frame
+                log.warning("depth worker: frame %s refused: %s", seq, verdict_problem)
+            self.stamp_problem = f"frame {seq}: {verdict_problem}"
+            return None
+        self.stamp_problem = None
+        if verdict.stamp_s != frame.stamp_s or (math.isfinite(arrival) and arrival != frame.arrival_s):
+            frame = replace(frame, stamp_s=verdict.stamp_s, arrival_s=arrival)
+        return frame
 
     def _prepare(self, frame: DepthFrame, q_enu_cam: np.ndarray | None = None, gated: bool = False) -> PreparedDepth:
         from mavrl_deploy.depth import preprocess_depth, relevel_depth
