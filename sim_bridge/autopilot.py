@@ -22,6 +22,12 @@ Link and identity
 - every COMMAND_LONG / COMMAND_INT / SET_MODE addressed to system 1 (or 0) is answered by COMMAND_ACK to
   the sender's system and component, whatever its system id; unparseable bytes are skipped and counted
   (`bad_data`).
+- a field no PX4 would act on is refused as PX4 refuses it, and never reaches the vehicle: a command whose
+  mode, message id or interval is NaN, infinite or out of range is DENIED; a PARAM_SET of NaN or inf keeps
+  the value and answers PARAM_VALUE with it; an offboard setpoint with an infinite or huge position,
+  velocity, acceleration or yaw (beyond SETPOINT_LIMITS; NaN stays PX4's "not set") is ignored like one
+  never sent (`setpoints_rejected`). A message whose handling still raises is dropped and counted
+  (`handler_errors`), and a step that raises is counted (`step_errors`): the real-time thread never dies.
 - MAVLink 2 signing (optional, `signing_key` = the 32-byte secret): everything sent is signed; an incoming
   message that is unsigned, wrongly signed or replayed (timestamp not newer than its stream's last) is
   dropped and counted (`signature_rejected`), and a sender gets telemetry only after one message of it
@@ -219,6 +225,21 @@ def _px4_params(cfg: DroneConfig) -> dict[str, ParamSpec]:
 _READ_ONLY_PARAMS = ("MAV_SYS_ID", "MAV_COMP_ID", "MAV_TYPE", "MPC_THR_HOVER")
 
 
+# The largest MAVLink 2 message id (24 bits).
+MAX_MSG_ID = (1 << 24) - 1
+# An offboard position/velocity setpoint field beyond these is not a setpoint (a local frame spans kilometres; no
+# multirotor flies 1 km/s): the message is ignored, as one whose fields PX4 finds invalid.
+SETPOINT_LIMITS = {"pos_m": 1.0e5, "vel_m_s": 1.0e3, "acc_m_s2": 1.0e3, "yaw_rad": 1.0e3}
+
+
+def _whole(value: float, high: int) -> int | None:
+    """A command parameter as the integer it carries (enum, id), or None when it is NaN, infinite or outside
+    [0, high] (PX4 DENIES such a command)."""
+    if not math.isfinite(value) or not 0.0 <= value <= high:
+        return None
+    return int(value)
+
+
 def int_param_to_float(value: int) -> float:
     """PX4's byte-wise INT32 encoding in PARAM_VALUE / PARAM_SET: the int's 4 bytes read as a float."""
     return struct.unpack("<f", struct.pack("<i", int(value)))[0]
@@ -377,6 +398,10 @@ class SimAutopilot:
             self._mav.signing = self._signing
         self.bad_data = 0               # datagrams or frames that did not parse (garbage, CRC, length)
         self.signature_rejected = 0     # unsigned, wrongly signed or replayed messages while signing is on
+        self.setpoints_rejected = 0     # offboard setpoints with an infinite or out-of-range field (ignored)
+        self.handler_errors = 0         # messages whose handling raised (dropped; the autopilot serves on)
+        self.step_errors = 0            # real-time steps that raised (counted; the thread goes on)
+        self.last_error = ""
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._sock.bind(listen)
@@ -507,7 +532,11 @@ class SimAutopilot:
         tick_s = self._steps_per_tick * self._pdt
         next_wall = self.clock.now()
         while not stop_event.is_set():
-            self.step(tick_s)
+            try:
+                self.step(tick_s)
+            except Exception as exc:  # noqa: BLE001 - a bug must not silence the autopilot for good
+                self.step_errors += 1
+                self.last_error = f"step: {type(exc).__name__}: {exc}"
             next_wall += tick_s / speed
             late = self.clock.now() - next_wall
             if late > tick_s / speed:  # more than a whole tick behind (sleep jitter below that is normal)
@@ -579,7 +608,11 @@ class SimAutopilot:
                     continue
                 if self._signing is not None:
                     peer.authenticated = True
-                self._handle(msg, peer)
+                try:
+                    self._handle(msg, peer)
+                except Exception as exc:  # noqa: BLE001 - one message must not take the autopilot down
+                    self.handler_errors += 1
+                    self.last_error = f"{msg.get_type()}: {type(exc).__name__}: {exc}"
 
     def _send(self, msg, gcs_only: bool = False, peer: _Peer | None = None) -> None:
         buf = msg.pack(self._mav)
@@ -650,9 +683,14 @@ class SimAutopilot:
     def _command(self, command: int, p: tuple, msg, peer: _Peer) -> None:
         if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             force = abs(p[1] - FORCE_MAGIC) < 0.5
-            result = self._arm_request(force) if p[0] > 0.5 else self._disarm_request(force)
+            if not math.isfinite(p[0]):
+                result = mavlink.MAV_RESULT_DENIED
+            else:
+                result = self._arm_request(force) if p[0] > 0.5 else self._disarm_request(force)
         elif command == mavlink.MAV_CMD_DO_SET_MODE:
-            result = self._set_mode_request(int(p[0]), int(p[1]), int(p[2]))
+            mode = [_whole(v, 255) for v in p[:3]]
+            result = (mavlink.MAV_RESULT_DENIED if None in mode  # PX4: an invalid mode is DENIED
+                      else self._set_mode_request(*mode))
         elif command == mavlink.MAV_CMD_NAV_TAKEOFF:
             alt_amsl = p[6]
             self._takeoff_alt_m = (self.params["MIS_TAKEOFF_ALT"] if not math.isfinite(alt_amsl)
@@ -661,10 +699,15 @@ class SimAutopilot:
         elif command == mavlink.MAV_CMD_NAV_LAND:
             result = self._set_mode_request(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *MODE_LAND)
         elif command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
-            result = self._set_interval(int(p[0]), p[1])
+            msg_id = _whole(p[0], MAX_MSG_ID)
+            result = (mavlink.MAV_RESULT_DENIED if msg_id is None or not math.isfinite(p[1])
+                      else self._set_interval(msg_id, p[1]))
         elif command in (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
-            msg_id = (int(p[0]) if command == mavlink.MAV_CMD_REQUEST_MESSAGE
+            msg_id = (_whole(p[0], MAX_MSG_ID) if command == mavlink.MAV_CMD_REQUEST_MESSAGE
                       else mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            if msg_id is None:
+                self._ack(command, mavlink.MAV_RESULT_DENIED, msg, peer)
+                return
             reply = self._build_message(msg_id)
             self._ack(command, mavlink.MAV_RESULT_ACCEPTED if reply is not None else mavlink.MAV_RESULT_UNSUPPORTED,
                       msg, peer)
@@ -715,7 +758,9 @@ class SimAutopilot:
             return
         spec = self._specs[name]
         if name not in _READ_ONLY_PARAMS:
-            if spec.is_int:
+            if spec.is_int and msg.param_type != mavlink.MAV_PARAM_TYPE_INT32 and not math.isfinite(msg.param_value):
+                value = math.nan     # a NaN/inf float for an integer parameter: kept as it was, answered below
+            elif spec.is_int:
                 value = float(float_to_int_param(msg.param_value) if msg.param_type == mavlink.MAV_PARAM_TYPE_INT32
                               else round(msg.param_value))
                 if name == "COM_OBL_RC_ACT" and int(value) not in (0, 4, 5):
@@ -725,6 +770,8 @@ class SimAutopilot:
                 value = float(msg.param_value)
             if math.isfinite(value):
                 self.params[name] = value
+            else:
+                self.statustext(mavlink.MAV_SEVERITY_WARNING, f"Parameter {name}: {value} rejected")
         self._send(self._param_value(name, list(self._specs).index(name)), peer=peer)
 
     # --- arming and modes --------------------------------------------------------------------------
@@ -861,6 +908,12 @@ class SimAutopilot:
         acc_ned = vec((msg.afx, msg.afy, msg.afz), (64, 128, 256))
         if np.all(np.isnan(pos_ned)) and np.all(np.isnan(vel_ned)) and np.all(np.isnan(acc_ned)):
             return
+        yaw_fields = (msg.yaw if not mask & 1024 else math.nan, msg.yaw_rate if not mask & 2048 else math.nan)
+        for values, limit in ((pos_ned, SETPOINT_LIMITS["pos_m"]), (vel_ned, SETPOINT_LIMITS["vel_m_s"]),
+                              (acc_ned, SETPOINT_LIMITS["acc_m_s2"]), (yaw_fields, SETPOINT_LIMITS["yaw_rad"])):
+            if any(not math.isnan(v) and not abs(v) <= limit for v in values):
+                self.setpoints_rejected += 1       # NaN is "not set" (PX4); inf or huge is no setpoint at all
+                return
         pos, vel, acc = ned_to_enu(pos_ned), ned_to_enu(vel_ned), ned_to_enu(acc_ned)
         if msg.coordinate_frame == mavlink.MAV_FRAME_BODY_NED:
             # PX4: BODY_NED velocities/accelerations are in the yaw-rotated frame (x forward, y right, z down).
