@@ -11,8 +11,8 @@ from __future__ import annotations
 from mavrl_deploy.clock import ManualClock
 from mavrl_deploy.config import DroneConfig
 from mavrl_deploy.records import DepthFrame
-from sim_bridge.autopilot import SimAutopilot
 from sim_bridge.camera_stream import CameraServer, SimDepthCamera
+from sim_bridge.px4.autopilot import SimAutopilot
 
 
 class LockstepSim:
@@ -58,7 +58,7 @@ class LockstepSim:
         if not dt_s >= 0.0:
             raise ValueError(f"LockstepSim.step: dt_s = {dt_s}; expected >= 0")
         ap = self.autopilot
-        t_end = ap._t_goal_s + dt_s
+        t_end = ap.goal_time_s + dt_s
         cam = self.camera
         if cam is not None:
             while cam.frame_time_s(self._next_seq) <= t_end + 1e-12:

@@ -18,8 +18,9 @@ from pathlib import Path
 
 from mavrl_deploy.clock import Clock, MonotonicClock
 from mavrl_deploy.config import DroneConfig
-from sim_bridge.autopilot import DEFAULT_LISTEN, DEFAULT_SEND_TO, SimAutopilot
 from sim_bridge.camera_stream import DEFAULT_CAMERA_ADDRESS, CameraServer, SimDepthCamera
+from sim_bridge.px4.autopilot import SimAutopilot
+from sim_bridge.px4.ids import DEFAULT_LISTEN, DEFAULT_SEND_TO
 
 CAMERA_START_TIMEOUT_S = 60.0  # a cold numba cache compiles the ray caster in the child first
 

@@ -21,19 +21,18 @@ from pymavlink import mavutil  # noqa: E402
 from mavrl_deploy.clock import ManualClock  # noqa: E402
 from mavrl_deploy.config import load_sim_config  # noqa: E402
 from mavrl_deploy.frames import quat_to_euler_zyx  # noqa: E402
-from sim_bridge.autopilot import (  # noqa: E402
+from sim_bridge.px4.autopilot import SimAutopilot
+from sim_bridge.px4.modes import (
     MODE_LAND,
     MODE_LOITER,
     MODE_OFFBOARD,
     MODE_POSCTL,
     MODE_TAKEOFF,
-    SimAutopilot,
     decode_px4_custom_mode,
-    float_to_int_param,
-    int_param_to_float,
     px4_base_mode,
     px4_custom_mode,
 )
+from sim_bridge.px4.params import float_to_int_param, int_param_to_float
 
 TLOG = PX4_TLOG
 ACCEPTED, TEMP_REJECTED, UNSUPPORTED = 0, 1, 3

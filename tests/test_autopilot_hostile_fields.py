@@ -19,7 +19,8 @@ from pymavlink import mavutil  # noqa: E402
 from mavrl_deploy.clock import ManualClock  # noqa: E402
 from mavrl_deploy.config import load_sim_config  # noqa: E402
 from mavrl_deploy.mavlink.wire import mavlink  # noqa: E402
-from sim_bridge.autopilot import MODE_LOITER, MODE_OFFBOARD, SimAutopilot  # noqa: E402
+from sim_bridge.px4.autopilot import SimAutopilot  # noqa: E402
+from sim_bridge.px4.modes import MODE_LOITER, MODE_OFFBOARD  # noqa: E402
 
 pytestmark = pytest.mark.integration
 HB = mavlink.MAVLINK_MSG_ID_HEARTBEAT

@@ -180,7 +180,7 @@ def test_geofence_breach_brakes_then_lands(flight_models, empty_world, tmp_path)
 
 
 def test_mode_taken_away_stops_commanding(flight_models, empty_world, tmp_path):
-    from sim_bridge.autopilot import MODE_POSCTL
+    from sim_bridge.px4.modes import MODE_POSCTL
 
     cfg = small_config()
     holder = {}

@@ -48,7 +48,9 @@ def _ground_abort_checks(f) -> None:
 
 
 def test_offboard_refused_aborts_on_the_ground_with_the_reason(flight_models, empty_world, tmp_path):
-    from sim_bridge.autopilot import MAIN_OFFBOARD, mavlink
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from sim_bridge.px4.modes import MAIN_OFFBOARD
 
     def setup(sim):
         ap = sim.autopilot

@@ -95,7 +95,7 @@ def fly_until_avoid(flight_models, tmp_path, sig: int):
 
 
 def test_sigkill_mid_flight_the_autopilot_failsafe_holds_and_the_log_reads_to_the_last_flush(flight_models, tmp_path):
-    from sim_bridge.autopilot import MODE_POSCTL
+    from sim_bridge.px4.modes import MODE_POSCTL
 
     out, rc, ap, t_sig, samples, log_dir, t_kill, cfg = fly_until_avoid(flight_models, tmp_path, signal.SIGKILL)
     assert rc == -signal.SIGKILL

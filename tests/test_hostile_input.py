@@ -41,7 +41,8 @@ from mavrl_deploy.mavlink.telemetry import Telemetry  # noqa: E402
 from mavrl_deploy.mavlink.wire import mavlink  # noqa: E402
 from mavrl_deploy.records import CameraIntrinsics, DepthFrame, RateThrustCommand  # noqa: E402
 from mavrl_deploy.safety import Phase, SupervisorEvent  # noqa: E402
-from sim_bridge.autopilot import MODE_LOITER, MODE_OFFBOARD, MODE_POSCTL, SimAutopilot, px4_custom_mode  # noqa: E402
+from sim_bridge.px4.autopilot import SimAutopilot  # noqa: E402
+from sim_bridge.px4.modes import MODE_LOITER, MODE_OFFBOARD, MODE_POSCTL, px4_custom_mode  # noqa: E402
 
 KEY = bytes(range(7, 39))
 FLOOD_DATAGRAMS = 3000

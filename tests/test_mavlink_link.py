@@ -485,7 +485,7 @@ def test_signing_accepts_signed_rejects_unsigned_and_wrong_key(tmp_path, port):
         link.close()
 
 
-# --- against the simulated PX4 (sim_bridge/autopilot.py) ------------------------------------------------
+# --- against the simulated PX4 (sim_bridge/px4/) ------------------------------------------------
 
 
 def _started_sim_autopilot(autopilot, cfg):
@@ -501,7 +501,7 @@ def _started_sim_autopilot(autopilot, cfg):
 def test_px4_arming_protocol_against_the_sim_autopilot():
     """docs/px4.md: OFFBOARD while disarmed is accepted with no setpoints, arming is then refused;
     after ~1.5 s of SET_ATTITUDE_TARGET it arms, and thrust above hover climbs (ENU z grows)."""
-    autopilot = pytest.importorskip("sim_bridge.autopilot")
+    autopilot = pytest.importorskip("sim_bridge.px4.autopilot")
     from mavrl_deploy.config import load_sim_config
     from mavrl_deploy.estimator import Estimator
 
@@ -555,7 +555,7 @@ def test_px4_arming_protocol_against_the_sim_autopilot():
 def test_unread_streams_are_silenced_on_our_link_and_restored_when_it_closes():
     """silence_streams: HIGHRES_IMU, ALTITUDE, ATTITUDE_TARGET stop, ATTITUDE once the quaternion came, what a
     ground station sharing the link shows (GLOBAL_POSITION_INT, VFR_HUD) keeps coming; close() restores them."""
-    autopilot = pytest.importorskip("sim_bridge.autopilot")
+    autopilot = pytest.importorskip("sim_bridge.px4.autopilot")
     from mavrl_deploy.config import load_sim_config
 
     cfg = load_sim_config()

@@ -29,7 +29,8 @@ from mavrl_deploy.mavlink.errors import HeartbeatTimeout, SigningKeyError  # noq
 from mavrl_deploy.mavlink.link import MavlinkLink  # noqa: E402
 from mavrl_deploy.mavlink.wire import mavlink  # noqa: E402
 from mavrl_deploy.records import RateThrustCommand  # noqa: E402
-from sim_bridge.autopilot import MODE_LOITER, MODE_POSCTL, SimAutopilot, px4_custom_mode  # noqa: E402
+from sim_bridge.px4.autopilot import SimAutopilot  # noqa: E402
+from sim_bridge.px4.modes import MODE_LOITER, MODE_POSCTL, px4_custom_mode  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 KEY = bytes(range(101, 133))

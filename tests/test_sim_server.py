@@ -17,7 +17,6 @@ from pymavlink import mavutil  # noqa: E402
 
 from mavrl_deploy.config import load_sim_config  # noqa: E402
 from mavrl_deploy.records import D435I_848X480, CameraIntrinsics, DepthFrame  # noqa: E402
-from sim_bridge.autopilot import MODE_TAKEOFF  # noqa: E402
 from sim_bridge.camera_stream import (  # noqa: E402
     HEADER_LEN,
     CameraServer,
@@ -27,6 +26,7 @@ from sim_bridge.camera_stream import (  # noqa: E402
     encode_frame,
     parse_address,
 )
+from sim_bridge.px4.modes import MODE_TAKEOFF  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 

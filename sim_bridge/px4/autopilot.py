@@ -1,0 +1,501 @@
+"""`SimAutopilot`: a PX4-like MAVLink 2 autopilot over UDP that flies the simulated quadrotor, in real time
+or in lockstep. What it does towards a companion computer is described in the package docstring
+(sim_bridge/px4/__init__.py); this file wires the parts: UDP in, commands, control, physics, telemetry out.
+"""
+
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from mavrl_deploy.clock import Clock, ManualClock, MonotonicClock
+from mavrl_deploy.config import DroneConfig
+from mavrl_deploy.frames import quat_from_yaw_enu, yaw_from_quat_enu_flu
+from sim_bridge.px4 import messages, setpoints
+from sim_bridge.px4.commander import Px4Commander
+from sim_bridge.px4.controllers import attitude_control, posvel_control
+from sim_bridge.px4.ids import CONTROL_RATE_HZ, DEFAULT_LISTEN, DEFAULT_SEND_TO, FORCE_MAGIC, SYSTEM_ID
+from sim_bridge.px4.messages import HOME_ALT_AMSL_M, TelemetryView, telemetry_view
+from sim_bridge.px4.modes import (
+    LANDED_ON_GROUND,
+    MODE_LAND,
+    MODE_LOITER,
+    MODE_OFFBOARD,
+    MODE_TAKEOFF,
+    decode_px4_custom_mode,
+)
+from sim_bridge.px4.params import MAX_MSG_ID, param_set_value, param_value_message, px4_params, whole_command_param
+from sim_bridge.px4.setpoints import Setpoint
+from sim_bridge.px4.streams import StreamSchedule
+from sim_bridge.px4.transport import Peer, UdpTransport
+from sim_bridge.quadrotor import CrashReport, Quadrotor
+
+# Hold modes brake to below this speed before latching the hold point (PX4's braking in position mode).
+HOLD_LATCH_SPEED_M_S = 0.3
+
+
+class SimAutopilot(Px4Commander):
+    """PX4-like autopilot: MAVLink over UDP in front, the simulated quadrotor behind.
+
+    Lockstep: call `step(dt_s)`; everything (UDP input, control, physics, telemetry) happens inside it.
+    Real time: `run(stop_event, speed)` (or `start()` / `stop()` for a thread) calls `step` at
+    CONTROL_RATE_HZ against `clock`.
+    """
+
+    def __init__(self, config: DroneConfig, world=None, clock: Clock | None = None,
+                 listen: tuple[str, int] = DEFAULT_LISTEN, send_to: tuple[str, int] | None = DEFAULT_SEND_TO,
+                 start_enu_m=None, start_yaw_enu_rad: float = 0.0, seed: int | None = None,
+                 on_crash: Callable[[CrashReport], None] | None = None,
+                 on_statustext: Callable[[int, str], None] | None = None,
+                 signing_key: bytes | None = None) -> None:
+        self.config = config
+        self.world = world
+        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self.on_crash = on_crash
+        self.on_statustext = on_statustext
+        sim = config.sim
+        self.quad = Quadrotor(config.airframe, world, seed=sim.seed if seed is None else seed,
+                              physics_rate_hz=sim.physics_rate_hz, gust_std_m_s2=sim.gust_std_m_s2)
+        self._pdt = self.quad.physics_dt_s
+        self._steps_per_tick = max(1, int(round(sim.physics_rate_hz / CONTROL_RATE_HZ)))
+        self._specs = px4_params(config)
+        self.params: dict[str, float] = {k: float(v.default) for k, v in self._specs.items()}
+        self._rng = np.random.default_rng(sim.seed if seed is None else seed)
+        self._transport = UdpTransport(listen, send_to, signing_key)
+        self.listen_addr: tuple[str, int] = self._transport.listen_addr
+        self.send_to = self._transport.send_to
+        self._peers = self._transport.peers     # address -> Peer, everyone it answers
+        self.setpoints_rejected = 0     # offboard setpoints with an infinite or out-of-range field (ignored)
+        self.handler_errors = 0         # messages whose handling raised (dropped; the autopilot serves on)
+        self.step_errors = 0            # real-time steps that raised (counted; the thread goes on)
+        self.last_error = ""
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._stop_event: threading.Event | None = None
+        self.overruns = 0
+        self.max_overrun_s = 0.0
+        if start_enu_m is None:
+            start_enu_m = getattr(world, "start_enu_m", (0.0, 0.0, 0.0)) if world is not None else (0.0, 0.0, 0.0)
+        self.reset(start_enu_m, start_yaw_enu_rad)
+
+    @property
+    def signing(self) -> bool:
+        """MAVLink 2 signing is on (the key itself is never exposed)."""
+        return self._transport.signing is not None
+
+    def __repr__(self) -> str:
+        return f"SimAutopilot(listen={self.listen_addr}, send_to={self.send_to}, signing={self.signing})"
+
+    # --- lifecycle ------------------------------------------------------------------------------
+
+    def reset(self, start_enu_m, yaw_enu_rad: float = 0.0) -> None:
+        """Reboot: disarmed on the ground at start_enu_m (its z is ignored), AUTO.LOITER, full battery."""
+        start = np.asarray(start_enu_m, dtype=float).reshape(3)
+        self.quad.reset((start[0], start[1], 0.0), yaw_enu_rad=yaw_enu_rad, on_ground=True)
+        self._n_phys = 0
+        self._t_goal_s = 0.0
+        self.home_enu_m = np.array([start[0], start[1], 0.0])
+        self.home_yaw_enu_rad = float(yaw_enu_rad)
+        self.mode: tuple[int, int] = MODE_LOITER
+        self._mode_after_disarm: tuple[int, int] = MODE_LOITER
+        self.armed = False
+        self.failsafe = False
+        self.crash: CrashReport | None = None
+        self.landed_state = LANDED_ON_GROUND
+        self._ground_since_s: float | None = 0.0
+        self._air_since_s: float | None = None
+        self._landed_since_s = 0.0
+        self._armed_at_s = 0.0
+        self._took_off_since_arm = False
+        self._setpoint: Setpoint | None = None
+        self._hold_pos: np.ndarray | None = None
+        self._hold_yaw = float(yaw_enu_rad)
+        self._takeoff_xy = tuple(self.home_enu_m[:2].tolist())
+        self._vel_int = [0.0, 0.0, 0.0]
+        self._takeoff_alt_m = self.params["MIS_TAKEOFF_ALT"]
+        self._rates_sp_flu = (0.0, 0.0, 0.0)
+        self._thrust_sp = 0.0
+        self._q_sp = tuple(quat_from_yaw_enu(yaw_enu_rad).tolist())
+        self._att_target_mask = 0
+        self._battery_used_mah = 0.0
+        self._statustext_id = 0
+        self._imu_last_vel = np.zeros(3)
+        self.statustexts: list[tuple[float, int, str]] = []
+        self._telem: TelemetryView | None = None
+        self._telem_state = None
+        self._streams = self._make_streams()
+
+    def close(self) -> None:
+        self.stop()
+        self._transport.close()
+
+    def __enter__(self) -> SimAutopilot:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def time_s(self) -> float:
+        """Sim time since boot."""
+        return self._n_phys * self._pdt
+
+    @property
+    def goal_time_s(self) -> float:
+        """The sim time `step` has been asked to reach (time_s is that, to the nearest physics step)."""
+        return self._t_goal_s
+
+    @property
+    def state(self):
+        """The vehicle's true state (QuadState); safe to read from another thread while `run` steps."""
+        with self._lock:
+            return self.quad.state
+
+    # --- lockstep --------------------------------------------------------------------------------
+
+    def step(self, dt_s: float) -> None:
+        """Advance the simulation by dt_s: read UDP input, control, integrate, send due telemetry."""
+        if not (dt_s >= 0.0 and math.isfinite(dt_s)):
+            raise ValueError(f"SimAutopilot.step: dt_s = {dt_s}; expected a finite duration >= 0")
+        with self._lock:
+            self._t_goal_s += dt_s
+            n_goal = int(round(self._t_goal_s / self._pdt))
+            while self._n_phys < n_goal:
+                k = min(self._steps_per_tick, n_goal - self._n_phys)
+                self._receive()
+                rates, thrust = self._control(k * self._pdt)
+                self.quad.step_flu(rates, thrust, k * self._pdt)
+                self._n_phys += k
+                self._after_physics(k * self._pdt)
+                self._send_due()
+            if isinstance(self.clock, ManualClock):
+                self.clock.sleep_until(self.time_s)
+
+    def advance_to(self, t_s: float) -> None:
+        """Lockstep until sim time t_s (to the nearest physics step); no-op if already there."""
+        self.step(max(t_s - self._t_goal_s, 0.0))
+
+    def poll(self) -> None:
+        """Read and answer pending UDP input without advancing time."""
+        with self._lock:
+            self._receive()
+
+    # --- real time -------------------------------------------------------------------------------
+
+    def run(self, stop_event: threading.Event, speed: float = 1.0) -> None:
+        """Run against `clock` at `speed` x real time until stop_event is set (overruns counted, not fatal)."""
+        if not (speed > 0.0 and math.isfinite(speed)):
+            raise ValueError(f"SimAutopilot.run: speed = {speed}; expected > 0")
+        tick_s = self._steps_per_tick * self._pdt
+        next_wall = self.clock.now()
+        while not stop_event.is_set():
+            try:
+                self.step(tick_s)
+            except Exception as exc:  # noqa: BLE001 - a bug must not silence the autopilot for good
+                self.step_errors += 1
+                self.last_error = f"step: {type(exc).__name__}: {exc}"
+            next_wall += tick_s / speed
+            late = self.clock.now() - next_wall
+            if late > tick_s / speed:  # more than a whole tick behind (sleep jitter below that is normal)
+                self.overruns += 1
+                self.max_overrun_s = max(self.max_overrun_s, late)
+                if late > 0.25:  # far behind (a stall): resynchronise instead of racing to catch up
+                    next_wall = self.clock.now()
+            self.clock.sleep_until(next_wall)
+
+    def start(self, speed: float = 1.0) -> None:
+        """Run in a daemon thread (real time)."""
+        if self._thread is not None:
+            raise RuntimeError("SimAutopilot.start: already running")
+        self._stop_event = threading.Event()
+        self._thread = threading.Thread(target=self.run, args=(self._stop_event, speed), name="sim-autopilot",
+                                        daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        if self._thread is not None and self._stop_event is not None:
+            self._stop_event.set()
+            self._thread.join(timeout=5.0)
+        self._thread = None
+        self._stop_event = None
+
+    # --- UDP -------------------------------------------------------------------------------------
+
+    @property
+    def bad_data(self) -> int:
+        """Datagrams or frames that did not parse (garbage, CRC, length)."""
+        return self._transport.bad_data
+
+    @property
+    def signature_rejected(self) -> int:
+        """Unsigned, wrongly signed or replayed messages while signing is on."""
+        return self._transport.signature_rejected
+
+    def _receive(self) -> None:
+        for msg, peer in self._transport.receive(self.time_s):
+            try:
+                self._handle(msg, peer)
+            except Exception as exc:  # noqa: BLE001 - one message must not take the autopilot down
+                self.handler_errors += 1
+                self.last_error = f"{msg.get_type()}: {type(exc).__name__}: {exc}"
+
+    def _send(self, msg, gcs_only: bool = False, peer: Peer | None = None) -> None:
+        self._transport.send(msg, gcs_only, peer)
+
+    def statustext(self, severity: int, text: str) -> None:
+        """STATUSTEXT to ground-station links only (PX4), in 50-character chunks."""
+        self.statustexts.append((self.time_s, severity, text))
+        if self.on_statustext is not None:
+            self.on_statustext(severity, text)
+        raw = text.encode("utf-8")
+        chunks = [raw[i:i + 50] for i in range(0, max(len(raw), 1), 50)]
+        for seq, chunk in enumerate(chunks):
+            self._send(mavlink.MAVLink_statustext_message(severity, chunk, self._statustext_id, seq), gcs_only=True)
+        self._statustext_id = (self._statustext_id + 1) % 65536
+
+    # --- message handling --------------------------------------------------------------------------
+
+    def _handle(self, msg, peer: Peer) -> None:
+        mid = msg.get_msgId()
+        if mid == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            if msg.type == mavlink.MAV_TYPE_GCS:
+                peer.is_gcs = True
+            return
+        target = getattr(msg, "target_system", 0)
+        if target not in (0, SYSTEM_ID):
+            return
+        if mid == mavlink.MAVLINK_MSG_ID_COMMAND_LONG:
+            params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+            self._command(msg.command, params, msg, peer)
+        elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_INT:
+            params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
+            self._command(msg.command, params, msg, peer)
+        elif mid == mavlink.MAVLINK_MSG_ID_SET_MODE:
+            result = self._set_mode_request(msg.base_mode, *decode_px4_custom_mode(msg.custom_mode))
+            self._ack(mavlink.MAV_CMD_DO_SET_MODE, result, msg, peer)
+        elif mid == mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
+            self._on_attitude_target(msg)
+        elif mid == mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
+            self._on_position_target(msg)
+        elif mid == mavlink.MAVLINK_MSG_ID_TIMESYNC:
+            if msg.tc1 == 0:  # a request: answer with our clock, echoing theirs
+                self._send(mavlink.MAVLink_timesync_message(int(self.time_s * 1e9), msg.ts1), peer=peer)
+        elif mid == mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
+            for i, name in enumerate(self._specs):
+                self._send(self._param_value(name, i), peer=peer)
+        elif mid == mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ:
+            names = list(self._specs)
+            name = msg.param_id.rstrip("\x00") if msg.param_index < 0 else (
+                names[msg.param_index] if msg.param_index < len(names) else "")
+            if name in self._specs:
+                self._send(self._param_value(name, names.index(name)), peer=peer)
+        elif mid == mavlink.MAVLINK_MSG_ID_PARAM_SET:
+            self._param_set(msg, peer)
+
+    def _ack(self, command: int, result: int, msg, peer: Peer) -> None:
+        self._send(mavlink.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(),
+                                                        msg.get_srcComponent()), peer=peer)
+
+    def _command(self, command: int, p: tuple, msg, peer: Peer) -> None:
+        if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            force = abs(p[1] - FORCE_MAGIC) < 0.5
+            if not math.isfinite(p[0]):
+                result = mavlink.MAV_RESULT_DENIED
+            else:
+                result = self._arm_request(force) if p[0] > 0.5 else self._disarm_request(force)
+        elif command == mavlink.MAV_CMD_DO_SET_MODE:
+            mode = [whole_command_param(v, 255) for v in p[:3]]
+            result = (mavlink.MAV_RESULT_DENIED if None in mode  # PX4: an invalid mode is DENIED
+                      else self._set_mode_request(*mode))
+        elif command == mavlink.MAV_CMD_NAV_TAKEOFF:
+            alt_amsl = p[6]
+            self._takeoff_alt_m = (self.params["MIS_TAKEOFF_ALT"] if not math.isfinite(alt_amsl)
+                                   else max(alt_amsl - HOME_ALT_AMSL_M, 0.5))
+            result = self._set_mode_request(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *MODE_TAKEOFF)
+        elif command == mavlink.MAV_CMD_NAV_LAND:
+            result = self._set_mode_request(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *MODE_LAND)
+        elif command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id = whole_command_param(p[0], MAX_MSG_ID)
+            result = (mavlink.MAV_RESULT_DENIED if msg_id is None or not math.isfinite(p[1])
+                      else self._set_interval(msg_id, p[1]))
+        elif command in (mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            msg_id = (whole_command_param(p[0], MAX_MSG_ID) if command == mavlink.MAV_CMD_REQUEST_MESSAGE
+                      else mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+            if msg_id is None:
+                self._ack(command, mavlink.MAV_RESULT_DENIED, msg, peer)
+                return
+            reply = self._build_message(msg_id)
+            self._ack(command, mavlink.MAV_RESULT_ACCEPTED if reply is not None else mavlink.MAV_RESULT_UNSUPPORTED,
+                      msg, peer)
+            if reply is not None:  # PX4 acks, then answers at once
+                self._send(reply, peer=peer)
+            return
+        else:
+            result = mavlink.MAV_RESULT_UNSUPPORTED
+        self._ack(command, result, msg, peer)
+
+    def _build_message(self, msg_id: int):
+        if msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return messages.autopilot_version()
+        s = self._streams.find(msg_id)
+        return s.build() if s is not None else None
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> int:
+        known = self._streams.set_interval(msg_id, interval_us, self.time_s)
+        return mavlink.MAV_RESULT_ACCEPTED if known else mavlink.MAV_RESULT_UNSUPPORTED
+
+    # --- params ------------------------------------------------------------------------------------
+
+    def _param_value(self, name: str, index: int):
+        return param_value_message(self._specs, self.params, name)
+
+    def _param_set(self, msg, peer: Peer) -> None:
+        name = msg.param_id.rstrip("\x00")
+        if name not in self._specs:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, f"Parameter {name} not found")
+            return
+        value, warnings = param_set_value(self._specs[name], name, self.params[name], msg.param_value, msg.param_type)
+        for warning in warnings:
+            self.statustext(mavlink.MAV_SEVERITY_WARNING, warning)
+        self.params[name] = value
+        self._send(self._param_value(name, list(self._specs).index(name)), peer=peer)
+
+    # --- setpoints ---------------------------------------------------------------------------------
+
+    def _on_attitude_target(self, msg) -> None:
+        previous = self._setpoint.thrust_norm if self._setpoint is not None else self.config.airframe.hover_thrust
+        sp = setpoints.attitude_target(msg, self.time_s, self.params, previous)
+        if sp is not None:
+            self._setpoint = sp
+
+    def _on_position_target(self, msg) -> None:
+        try:
+            sp = setpoints.position_target(msg, self.time_s, float(yaw_from_quat_enu_flu(self.quad.state.q_enu_flu)))
+        except setpoints.SetpointOutOfLimits:
+            self.setpoints_rejected += 1
+            return
+        if sp is not None:
+            self._setpoint = sp
+
+    # --- control ------------------------------------------------------------------------------------
+
+    def _control(self, dt: float) -> tuple[tuple[float, float, float], float]:
+        """Rate setpoint (FLU) and normalised thrust for the next tick."""
+        zero = (0.0, 0.0, 0.0)
+        if not self.armed or self.crash is not None:
+            self._rates_sp_flu, self._thrust_sp = zero, 0.0
+            return zero, 0.0
+        landed = self.landed_state == LANDED_ON_GROUND
+        nan3 = (math.nan, math.nan, math.nan)
+        if self.mode == MODE_OFFBOARD:
+            sp = self._setpoint
+            if sp is None or not self.offboard_signal_ok():
+                rates, thrust = zero, (0.0 if landed else self.config.airframe.hover_thrust)
+            elif sp.kind == "rates":
+                self._att_target_mask = 128
+                rates, thrust = sp.rates_flu_rad_s, sp.thrust_norm
+            elif sp.kind == "attitude":
+                self._att_target_mask = 0
+                self._q_sp = sp.q_enu_flu
+                rates = attitude_control(self.params, self.quad.state.q_enu_flu.tolist(), sp.q_enu_flu,
+                                         sp.rates_flu_rad_s)
+                thrust = sp.thrust_norm
+            else:
+                rates, thrust = self._posvel_control(self.quad.state, dt, sp.pos_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2,
+                                                     sp.yaw_enu_rad, sp.yaw_rate_enu_rad_s)
+        elif landed and self.mode != MODE_TAKEOFF:
+            rates, thrust = zero, 0.0  # armed on the ground: motors at idle, no take-off
+        elif self.mode == MODE_TAKEOFF:
+            st = self.quad.state
+            target = (self._takeoff_xy[0], self._takeoff_xy[1], self.home_enu_m[2] + self._takeoff_alt_m)
+            vz_max = self.params["MPC_TKO_SPEED"]
+            rates, thrust = self._posvel_control(st, dt, target, nan3, nan3, self._hold_yaw, math.nan,
+                                                 vz_limits=(-vz_max, vz_max))
+            if abs(st.pos_enu_m[2] - target[2]) < 0.15 and abs(st.vel_enu_m_s[2]) < 0.3:
+                self._enter_mode(MODE_LOITER)
+        elif self.mode == MODE_LAND:
+            st = self.quad.state
+            hold = self._hold_point(st)
+            vz = -self.params["MPC_LAND_SPEED"]
+            if hold is not None:
+                pos, vel = (hold[0], hold[1], math.nan), (math.nan, math.nan, vz)
+            else:
+                pos, vel = nan3, (0.0, 0.0, vz)
+            rates, thrust = self._posvel_control(st, dt, pos, vel, nan3, self._hold_yaw, math.nan)
+        else:  # POSCTL and AUTO.LOITER: brake, then hold the point where it stopped
+            st = self.quad.state
+            hold = self._hold_point(st)
+            if hold is None:
+                rates, thrust = self._posvel_control(st, dt, nan3, zero, nan3, self._hold_yaw, math.nan)
+            else:
+                rates, thrust = self._posvel_control(st, dt, hold, nan3, nan3, self._hold_yaw, math.nan)
+        self._rates_sp_flu, self._thrust_sp = rates, thrust
+        return rates, thrust
+
+    def _hold_point(self, st) -> tuple[float, float, float] | None:
+        if self._hold_pos is None and float(np.linalg.norm(st.vel_enu_m_s)) < HOLD_LATCH_SPEED_M_S:
+            self._hold_pos = tuple(st.pos_enu_m.tolist())
+        return self._hold_pos
+
+    def _posvel_control(self, st, dt: float, pos_sp, vel_ff, acc_ff, yaw_sp: float, yaw_rate_sp: float,
+                        vz_limits: tuple[float, float] | None = None) -> tuple[tuple[float, float, float], float]:
+        """controllers.posvel_control on this autopilot's parameters, integrator and held yaw."""
+        out = posvel_control(self.params, self.config.airframe, st, dt, pos_sp, vel_ff, acc_ff, yaw_sp, yaw_rate_sp,
+                             self._vel_int, self._hold_yaw, vz_limits)
+        self._vel_int, self._hold_yaw = list(out.vel_int), out.hold_yaw_enu_rad
+        self._q_sp, self._att_target_mask = out.q_sp_enu_flu, 0
+        return out.rates_flu_rad_s, out.thrust_norm
+
+    # --- telemetry ---------------------------------------------------------------------------------------
+
+    def _make_streams(self) -> StreamSchedule:
+        r = self.config.sim.telemetry_rate_hz
+        m = mavlink
+        table = [
+            (m.MAVLINK_MSG_ID_HEARTBEAT, 1.0, lambda: messages.heartbeat(self.mode, self.armed, self.system_status)),
+            (m.MAVLINK_MSG_ID_ATTITUDE, 2.0 * r, lambda: messages.attitude(self._telemetry())),
+            (m.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, r, lambda: messages.attitude_quaternion(self._telemetry())),
+            (m.MAVLINK_MSG_ID_HIGHRES_IMU, r, self._highres_imu),
+            (m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, r,
+             lambda: messages.global_position_int(self._telemetry(), self.home_enu_m[2])),
+            (m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0, lambda: messages.local_position_ned(self._telemetry())),
+            (m.MAVLINK_MSG_ID_ODOMETRY, 30.0, lambda: messages.odometry(self._telemetry())),
+            (m.MAVLINK_MSG_ID_TIMESYNC, 10.0, lambda: messages.timesync(self.time_s)),
+            (m.MAVLINK_MSG_ID_ALTITUDE, 10.0, lambda: messages.altitude(self._telemetry(), self.home_enu_m[2])),
+            (m.MAVLINK_MSG_ID_VFR_HUD, 10.0, lambda: messages.vfr_hud(self._telemetry(), self._thrust_sp)),
+            (m.MAVLINK_MSG_ID_ATTITUDE_TARGET, 10.0, lambda: messages.attitude_target(
+                self._telemetry().boot_ms, self._att_target_mask, self._q_sp, self._rates_sp_flu, self._thrust_sp)),
+            (m.MAVLINK_MSG_ID_SYS_STATUS, 5.0, lambda: messages.sys_status(*self._battery())),
+            (m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0, lambda: messages.extended_sys_state(self.landed_state)),
+            (m.MAVLINK_MSG_ID_HOME_POSITION, 0.5,
+             lambda: messages.home_position(self.home_enu_m, self.home_yaw_enu_rad)),
+            (m.MAVLINK_MSG_ID_BATTERY_STATUS, 0.5,
+             lambda: messages.battery_status(*self._battery(), self._battery_used_mah)),
+        ]
+        return StreamSchedule(table, self._steps_per_tick * self._pdt)
+
+    def _send_due(self) -> None:
+        """Send the streams that are due on this tick (StreamSchedule's grid)."""
+        for s in self._streams.due(self.time_s):
+            self._send(s.build())
+
+    def _telemetry(self) -> TelemetryView:
+        """messages.telemetry_view of the current state, once per physics state (every message of a tick shares it)."""
+        st = self.quad.state
+        if self._telem is None or self._telem_state is not st:
+            self._telem = telemetry_view(st, self.time_s)
+            self._telem_state = st
+        return self._telem
+
+    def _highres_imu(self):
+        t = self._telemetry()
+        return messages.highres_imu(t, self._rng.normal(0.0, 1.0, 6).tolist())
+
+    def _battery(self) -> tuple[float, float, float]:
+        sim = self.config.sim
+        return messages.battery(sim.battery_cells, sim.battery_capacity_mah, self._battery_used_mah, self.quad.thrust_n)
