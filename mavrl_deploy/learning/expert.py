@@ -34,11 +34,11 @@ class ExpertConfig:
     soft_clearance_m: float = 1.5  # cells closer than this cost up to 1 + near_cost per cell length
     near_cost: float = 3.0
     lookahead_m: float = 2.5  # the carrot, along the field's path
-    v_min_m_s: float = 1.0
-    v_max_m_s: float = 4.0
-    clear_slow_m: float = 0.5  # clearance along the look-ahead at which the speed is v_min ...
-    clear_fast_m: float = 2.5  # ... and v_max
-    k_v: float = 2.0  # 1/s: velocity error -> acceleration
+    v_min_m_s: float = 1.5
+    v_max_m_s: float = 5.0  # the paper's drone reaches 5.5 m/s
+    clear_slow_m: float = 0.4  # clearance along the look-ahead at which the speed is v_min ...
+    clear_fast_m: float = 2.0  # ... and v_max
+    k_v: float = 2.5  # 1/s: velocity error -> acceleration
     k_z: float = 1.2  # 1/s: altitude error -> vertical speed demand
     k_psi: float = 2.0  # 1/s: bearing of the carrot -> yaw rate
     slow_bearing_rad: float = 0.5  # beyond this angle between heading and carrot the speed drops
@@ -147,21 +147,21 @@ def goal_field(grid: ClearanceGrid, costs: np.ndarray, goal_enu_m: np.ndarray) -
     return GoalField(grid, dist, nxt, np.asarray(goal_enu_m, dtype=np.float64).copy())
 
 
-def _entry_cell(field: GoalField, i: int, j: int) -> int:
+@njit(cache=True)
+def _entry_cell(dist: np.ndarray, nx: int, ny: int, i: int, j: int) -> int:
     """The cell the expert flies from: its own, or where it sits in a wall or an unreachable pocket, the
-    reachable cell nearby with the least (cost-to-go + distance to it)."""
-    ny, nx = field.grid.clearance_m.shape
+    reachable cell nearby with the least (cost-to-go + 3 x distance to it); -1 when none is within 8 cells."""
     c = j * nx + i
-    if np.isfinite(field.dist[c]):
+    if np.isfinite(dist[c]):
         return c
-    best, best_cost = -1, np.inf
     for r in (2, 4, 8):
+        best, best_cost = -1, np.inf
         for dj in range(-r, r + 1):
             for di in range(-r, r + 1):
                 ii, jj = i + di, j + dj
                 if 0 <= ii < nx and 0 <= jj < ny:
                     k = jj * nx + ii
-                    cost = field.dist[k] + math.hypot(di, dj) * 3.0
+                    cost = dist[k] + math.sqrt(di * di + dj * dj) * 3.0
                     if cost < best_cost:
                         best, best_cost = k, cost
         if best >= 0:
@@ -169,16 +169,53 @@ def _entry_cell(field: GoalField, i: int, j: int) -> int:
     return -1
 
 
-def _visible(grid: ClearanceGrid, a_xy: np.ndarray, b_xy: np.ndarray, min_clear_m: float) -> bool:
+@njit(cache=True)
+def _visible(clear: np.ndarray, x0: float, y0: float, cell: float, ax: float, ay: float, bx: float, by: float,
+             min_clear_m: float) -> bool:
     """True when the straight segment a -> b keeps min_clear_m from every obstacle (sampled every half cell)."""
-    n = max(2, int(np.hypot(*(b_xy - a_xy)) / (0.5 * grid.cell_m)) + 1)
-    ny, nx = grid.clearance_m.shape
-    t = np.linspace(0.0, 1.0, n)
-    px = a_xy[0] + t * (b_xy[0] - a_xy[0])
-    py = a_xy[1] + t * (b_xy[1] - a_xy[1])
-    ii = np.clip(np.rint((px - grid.x0_m) / grid.cell_m).astype(np.int64), 0, nx - 1)
-    jj = np.clip(np.rint((py - grid.y0_m) / grid.cell_m).astype(np.int64), 0, ny - 1)
-    return bool(np.all(grid.clearance_m[jj, ii] >= min_clear_m))
+    ny, nx = clear.shape
+    n = max(2, int(math.hypot(bx - ax, by - ay) / (0.5 * cell)) + 1)
+    for k in range(n):
+        t = k / (n - 1)
+        i = min(max(int(round((ax + t * (bx - ax) - x0) / cell)), 0), nx - 1)
+        j = min(max(int(round((ay + t * (by - ay) - y0) / cell)), 0), ny - 1)
+        if clear[j, i] < min_clear_m:
+            return False
+    return True
+
+
+@njit(cache=True)
+def _carrot_kernel(clear: np.ndarray, dist: np.ndarray, nxt: np.ndarray, x0: float, y0: float, cell: float,
+                   px: float, py: float, gx: float, gy: float, lookahead_m: float, min_clear_m: float
+                   ) -> tuple[float, float, float, float]:
+    ny, nx = clear.shape
+    i = min(max(int(round((px - x0) / cell)), 0), nx - 1)
+    j = min(max(int(round((py - y0) / cell)), 0), ny - 1)
+    c = _entry_cell(dist, nx, ny, i, j)
+    if c < 0:
+        return gx, gy, clear[j, i], 1.0
+    least = clear[j, i]
+    walked = 0.0
+    prev_x, prev_y = x0 + (c % nx) * cell, y0 + (c // nx) * cell
+    best_x, best_y, best_walked = prev_x, prev_y, 0.0
+    for _ in range(int(lookahead_m / cell) + 1):
+        n = nxt[c]
+        if n < 0:
+            break
+        c = n
+        hx, hy = x0 + (c % nx) * cell, y0 + (c // nx) * cell
+        walked += math.hypot(hx - prev_x, hy - prev_y)
+        prev_x, prev_y = hx, hy
+        least = min(least, clear[c // nx, c % nx])
+        if _visible(clear, x0, y0, cell, px, py, hx, hy, min_clear_m):
+            best_x, best_y, best_walked = hx, hy, walked
+        if walked >= lookahead_m:
+            break
+    if nxt[c] < 0 and best_walked >= walked - 1e-9 and _visible(clear, x0, y0, cell, px, py, gx, gy, min_clear_m):
+        best_x, best_y = gx, gy  # the goal itself is in reach: fly at it, not at its cell centre
+    straight = math.hypot(best_x - px, best_y - py)
+    winding = max(best_walked, straight) / straight if straight > 1e-6 else 1.0
+    return best_x, best_y, least, winding
 
 
 def carrot(field: GoalField, pos_enu_m: np.ndarray, lookahead_m: float, min_clear_m: float
@@ -188,35 +225,10 @@ def carrot(field: GoalField, pos_enu_m: np.ndarray, lookahead_m: float, min_clea
     The carrot is the farthest point of the field's path, up to lookahead_m along it, that the drone reaches in
     a straight line keeping min_clear_m: flying at a point further round a bend would cut the corner."""
     g = field.grid
-    ny, nx = g.clearance_m.shape
-    i, j = g.cell_of(pos_enu_m[:2])
-    c = _entry_cell(field, i, j)
-    goal_xy = field.goal_enu_m[:2]
-    pos_xy = np.asarray(pos_enu_m[:2], dtype=np.float64)
-    if c < 0:
-        return goal_xy.copy(), float(g.clearance_m[j, i]), 1.0
-    least = float(g.clearance_m[j, i])
-    walked = 0.0
-    prev = np.array([g.x0_m + (c % nx) * g.cell_m, g.y0_m + (c // nx) * g.cell_m])
-    best, best_walked = prev, 0.0
-    for _ in range(int(lookahead_m / g.cell_m) + 1):
-        n = field.nxt[c]
-        if n < 0:
-            break
-        c = n
-        here = np.array([g.x0_m + (c % nx) * g.cell_m, g.y0_m + (c // nx) * g.cell_m])
-        walked += float(np.hypot(*(here - prev)))
-        prev = here
-        least = min(least, float(g.clearance_m[c // nx, c % nx]))
-        if _visible(g, pos_xy, here, min_clear_m):
-            best, best_walked = here, walked
-        if walked >= lookahead_m:
-            break
-    if field.nxt[c] < 0 and best_walked >= walked - 1e-9 and _visible(g, pos_xy, goal_xy, min_clear_m):
-        best = goal_xy.copy()  # the goal itself is in reach: fly at it, not at its cell centre
-    straight = float(np.hypot(*(best - pos_xy)))
-    winding = max(best_walked, straight) / straight if straight > 1e-6 else 1.0
-    return best, least, winding
+    tx, ty, least, winding = _carrot_kernel(g.clearance_m, field.dist, field.nxt, g.x0_m, g.y0_m, g.cell_m,
+                                            float(pos_enu_m[0]), float(pos_enu_m[1]), float(field.goal_enu_m[0]),
+                                            float(field.goal_enu_m[1]), float(lookahead_m), float(min_clear_m))
+    return np.array([tx, ty]), float(least), float(winding)
 
 
 def expert_action(field: GoalField, pos_enu_m: np.ndarray, vel_heading_m_s: np.ndarray, yaw_enu_rad: float,
