@@ -30,7 +30,8 @@ from sim_bridge.camera import (  # noqa: E402
     render_depth_reference_numpy,
     render_training_batch,
 )
-from sim_bridge.world import distance_to_obstacles, generate_world  # noqa: E402
+from sim_bridge.world.generator import generate_world  # noqa: E402
+from sim_bridge.world.sdf import distance_to_obstacles  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "camera.json"
 

@@ -1,6 +1,6 @@
 """Deployment success: `mavrl dry-run` (two processes, UDP, real time) on seeded medium-clutter maps vs the kinematic env.
 
-For each of --maps seeded maps (Poisson radius spread evenly over 4-5 m, sim_bridge.world.generate_world, seeds
+For each of --maps seeded maps (Poisson radius spread evenly over 4-5 m, sim_bridge.world.generator.generate_world, seeds
 from --seed-base) it flies the model through `mavrl_deploy.dryrun.dry_run` (the sim as its own process, the
 daemon's loop over MAVLink/UDP and the camera socket, D435i camera, MPC, latency: the deployment path) from
 the map's start to its goal, and flies the same model's torch weights (MODEL/torch, what export copied) on the
@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from mavrl_deploy.config import load_sim_config
     from mavrl_deploy.dryrun import DryRunError, dry_run, load_policy_and_mpc, lockstep_config, resolve_model
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     try:
         model_dir = resolve_model(args.model)

@@ -3,7 +3,7 @@
 Two shifted domains (--domain), both with the D435i in its 424x240 @ 15 fps depth mode while the shipped model
 was trained on the parametric error model at the 256x256 training camera:
 - "hall" (default): the paper's real-world case, a background standing close behind the obstacles (section V):
-  every forest map walled in as an indoor arena (`sim_bridge.world.enclose_in_hall`: walls 6 m either side of
+  every forest map walled in as an indoor arena (`sim_bridge.world.generator.enclose_in_hall`: walls 6 m either side of
   the start-goal line, 2 m behind the goal, 3 m behind the start), depth from the parametric error model;
 - "sgm": the forest maps as in training, depth from the sim camera's SGM stereo (`[sim] depth_noise = "sgm"`:
   OpenCV's semi-global matcher on rendered IR pairs, sim_bridge/stereo.py), ~10x slower to fly.
@@ -67,7 +67,7 @@ def shifted_config(domain: str):
 
 
 def shifted_world(domain: str, seed: int, radius: float):
-    from sim_bridge.world import enclose_in_hall, generate_world
+    from sim_bridge.world.generator import enclose_in_hall, generate_world
 
     world = generate_world(seed, poisson_radius_m=radius)
     return enclose_in_hall(world, half_width_m=HALL_HALF_WIDTH_M) if domain == "hall" else world

@@ -190,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     warnings.simplefilter("ignore", UserWarning)  # the shipped thrust-curve note is not a bench figure
 
     from mavrl_deploy.config import load_sim_config
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     cfg = load_sim_config()
     if args.noise is not None:

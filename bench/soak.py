@@ -79,7 +79,7 @@ class Mission:
 
 
 def _world(seed: int, empty: bool):
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     if empty:
         return generate_world(seed, obstacle_free=True)

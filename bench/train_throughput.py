@@ -40,7 +40,7 @@ RESULTS = REPO_ROOT / "bench" / "results" / "train_throughput.json"
 def _env(vae, memory, n_envs: int, precision: str, channels_last: bool, seed: int = 0, lanes: int = 1):
     from mavrl_deploy.learning.encoder import FrozenEncoder
     from sim_bridge.env import EnvConfig, KinematicBatch, MavrlVecEnv, make_map_info
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     cfg = EnvConfig()
     world = generate_world(41, poisson_radius_m=4.0)

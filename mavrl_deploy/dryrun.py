@@ -163,7 +163,7 @@ class DryRunSummary:
 
 def summarize(result: FlightResult, world, goal_enu_m, radius_m: float, crashed: bool = False) -> DryRunSummary:
     """Outcome and figures of one flight (AvoidBench success: within the goal tolerance with no collision)."""
-    from sim_bridge.world import distance_to_obstacles
+    from sim_bridge.world.sdf import distance_to_obstacles
 
     ev = {e.code: e for e in result.events}
     t, p, v = result.trajectory_t_s, result.trajectory_pos_enu_m, result.trajectory_vel_enu_m_s
@@ -216,7 +216,7 @@ def plot_trajectory(world, result: FlightResult, goal_enu_m, path: str | Path, t
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
 
-    from sim_bridge.world import draw_world
+    from sim_bridge.world.plot import draw_world
 
     p, v = result.trajectory_pos_enu_m, result.trajectory_vel_enu_m_s
     fig, ax = plt.subplots(figsize=(7, 7.5))

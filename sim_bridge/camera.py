@@ -36,7 +36,7 @@ from numba import njit, prange
 from mavrl_deploy.depth import camera_pose
 from mavrl_deploy.frames import quat_to_matrix
 from mavrl_deploy.records import D435I_640X480, D435I_848X480, TRAINING_CAMERA, CameraIntrinsics
-from sim_bridge.world import World
+from sim_bridge.world.model import World
 
 __all__ = [
     "D435I_640X480", "D435I_848X480", "TRAINING_CAMERA", "NOISE_MODES", "DepthCamera", "StereoNoiseParams",

@@ -136,9 +136,9 @@ class MapInfo:
 
 
 def make_map_info(world: Any, cfg: EnvConfig, map_id: int, trav_m: float | None = None) -> MapInfo:
-    """TRAV (sim_bridge.world.traversability) and bounds of a world, for the arrival reward and the bounds check."""
+    """TRAV (sim_bridge.world.trav.traversability) and bounds of a world, for the arrival reward and the bounds check."""
     if trav_m is None:
-        from sim_bridge.world import traversability
+        from sim_bridge.world.trav import traversability
 
         trav_m = float(traversability(world, grid_step_m=cfg.trav_grid_step_m).trav_m)
     return MapInfo(world, float(trav_m), arrival_reward(float(trav_m), cfg), world_bounds_xy(world), int(map_id))
@@ -189,7 +189,7 @@ class KinematicBatch:
     def _spawn_one(self, m: MapInfo) -> tuple[np.ndarray, np.ndarray]:
         """A start in the start strip and a goal 28-34 m further along +y, both clear of obstacles; the
         world's own start and goal when 200 draws find none (a very dense map)."""
-        from sim_bridge.world import distance_to_obstacles
+        from sim_bridge.world.sdf import distance_to_obstacles
 
         c, r = self.cfg, self.rng
         n = 200
@@ -254,7 +254,7 @@ class KinematicBatch:
         """Swept collision of the drone's disc along p0 -> p1. The signed distance is 1-Lipschitz, so a step
         whose end point is farther than radius + step length from every obstacle is clear without the
         (10x costlier) exact segment query; only the others get it."""
-        from sim_bridge.world import distance_to_obstacles, segment_min_distance
+        from sim_bridge.world.sdf import distance_to_obstacles, segment_min_distance
 
         hit = np.zeros(self.n, dtype=bool)
         groups: dict[int, list[int]] = {}

@@ -18,7 +18,7 @@ exponential for the attitude:
   and a seeded Gauss-Markov gust (`gust_std_m_s2`) so runs are deterministic for a seed but not noise-free;
 - ground (z = 0 ENU): sitting or landing gently is contact (no crash); touching it faster than
   `GROUND_CRASH_SPEED_M_S` or tilted more than `GROUND_CRASH_TILT_DEG` is a crash;
-- obstacles: `sim_bridge.world.distance_to_obstacles(world, points)` below `radius_m` at any physics step is
+- obstacles: `sim_bridge.world.sdf.distance_to_obstacles(world, points)` below `radius_m` at any physics step is
   a crash. After a crash the vehicle stays where it hit until `reset`.
 """
 
@@ -415,7 +415,7 @@ class Quadrotor:
     # --- internals ------------------------------------------------------------------------------
 
     def _check_obstacles(self, pos: np.ndarray, speed: np.ndarray, t0: float, dt: float) -> None:
-        from sim_bridge.world import distance_to_obstacles
+        from sim_bridge.world.sdf import distance_to_obstacles
 
         dist = np.asarray(distance_to_obstacles(self.world, pos), dtype=float)
         self._clearance_m = float(dist.min()) - self.airframe.radius_m

@@ -27,7 +27,8 @@ CAMERA_START_TIMEOUT_S = 60.0  # a cold numba cache compiles the ray caster in t
 
 def load_world_arg(arg: str):
     """`--world SEED_OR_FILE`: an integer seed (generate_world) or a world JSON file."""
-    from sim_bridge.world import World, generate_world
+    from sim_bridge.world.generator import generate_world
+    from sim_bridge.world.model import World
 
     text = str(arg).strip()
     if text.lstrip("-").isdigit():
@@ -176,7 +177,7 @@ def _camera_process(conn, camera_cfg, world_dict: dict, noise: str, seed: int, a
     """Child process: render the poses the parent sends ((seq, QuadState); None = stop) and publish them."""
     import signal
 
-    from sim_bridge.world import World
+    from sim_bridge.world.model import World
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the whole group; the parent stops us
     try:

@@ -18,7 +18,7 @@ from numba import njit
 from mavrl_deploy.frames import quat_to_matrix
 from mavrl_deploy.records import CameraIntrinsics
 from sim_bridge.camera import _mix64, _normal, render_depth_m
-from sim_bridge.world import World
+from sim_bridge.world.model import World
 
 _OFFSET = 1 << 31   # keeps lattice indices positive for the hash
 

@@ -341,7 +341,7 @@ def test_disarm_in_flight_refused_unless_forced_then_the_fall_is_a_crash(cfg, li
 
 
 def test_crash_into_an_obstacle_is_reported(cfg, link):
-    from sim_bridge.world import World
+    from sim_bridge.world.model import World
 
     world = World(cylinders_m=[[3.0, 0.0, 0.3, 6.0]], boxes_m=np.zeros((0, 7)), ellipsoids_m=np.zeros((0, 6)),
                   bounds_xy_m=(-10.0, 10.0, -10.0, 10.0), height_limit_m=10.0, start_enu_m=(0.0, 0.0, 0.0),

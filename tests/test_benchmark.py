@@ -48,7 +48,8 @@ def test_astar_goes_around_a_wall_through_its_gap():
 
 
 def test_reference_on_an_empty_world_and_inflation():
-    from sim_bridge.world import World, generate_world
+    from sim_bridge.world.generator import generate_world
+    from sim_bridge.world.model import World
 
     w = generate_world(3, obstacle_free=True)
     straight = float(np.linalg.norm((w.goal_enu_m - w.start_enu_m)[:2]))
@@ -204,7 +205,7 @@ def test_fixed_speed_reward_terms():
 
 def test_fixed_speed_batch_replaces_the_velocity_term():
     from sim_bridge.env import RUNNING, EnvConfig, KinematicBatch, make_map_info
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     cfg = EnvConfig()
     m = make_map_info(generate_world(1, obstacle_free=True), cfg, 1, trav_m=math.inf)
@@ -223,7 +224,7 @@ def test_fixed_speed_batch_replaces_the_velocity_term():
 
 
 def test_map_selection_groups_by_radius_and_replays():
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     cfg = BenchConfig(groups=3, maps=2, trials=2)
     maps = select_maps(cfg)

@@ -22,7 +22,9 @@ from sim_bridge.camera import (
     render_depth_reference_numpy,
     render_training_batch,
 )
-from sim_bridge.world import World, distance_to_obstacles, generate_world
+from sim_bridge.world.generator import generate_world
+from sim_bridge.world.model import World
+from sim_bridge.world.sdf import distance_to_obstacles
 
 Z4, Z7, Z6 = np.zeros((0, 4)), np.zeros((0, 7)), np.zeros((0, 6))
 SMALL = CameraIntrinsics(160, 120, 90.0, 92.0, 79.3, 61.7)   # odd principal point on purpose

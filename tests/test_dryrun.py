@@ -33,7 +33,7 @@ def flight_models(tmp_path_factory):
 @pytest.fixture(scope="module")
 def mission(tmp_path_factory):
     """(config file, world file, cfg, world) for an obstacle-free dry run."""
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     base = tmp_path_factory.mktemp("dry")
     cfg = small_config()

@@ -23,7 +23,8 @@ from sim_bridge.env import (
     progress_reward,
     segment_closest_point,
 )
-from sim_bridge.world import World, generate_world
+from sim_bridge.world.generator import generate_world
+from sim_bridge.world.model import World
 
 
 def _world(cylinders=()):
@@ -108,7 +109,7 @@ def test_bounds_arrival_timeout():
 
 
 def test_spawn_on_a_real_forest_is_clear_and_faces_the_goal():
-    from sim_bridge.world import distance_to_obstacles
+    from sim_bridge.world.sdf import distance_to_obstacles
 
     world = generate_world(11, poisson_radius_m=4.0)
     b = KinematicBatch(16, make_map_info(world, EnvConfig(), 11), EnvConfig(), seed=3)

@@ -42,7 +42,7 @@ def fly_until_avoid(flight_models, tmp_path, sig: int):
     (sim s), samples, log dir, t_kill (monotonic s), cfg)."""
     from mavrl_deploy.dryrun import config_to_toml, free_udp_port
     from sim_bridge.server import SimServer
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     cfg = small_config()
     world = generate_world(1, obstacle_free=True)

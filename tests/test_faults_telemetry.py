@@ -33,7 +33,7 @@ def flight_models(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def empty_world():
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     return generate_world(1, obstacle_free=True)
 

@@ -39,7 +39,7 @@ def write_log(path: Path, world_seed: int, ticks: int = TICKS, camera: dict = SM
     from mavrl_deploy.frames import quat_from_euler_zyx
     from mavrl_deploy.observation import compute_x_t_from_world_velocity
     from sim_bridge.camera_stream import SimDepthCamera
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     cfg = load_sim_config()
     cam_cfg = dataclasses.replace(cfg.camera, **camera)

@@ -528,7 +528,7 @@ def test_disk_full_in_flight_stops_logging_with_an_event_and_the_flight_goes_on(
     from test_flight import build_models, small_config
 
     from mavrl_deploy import flightlog
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     models = build_models(tmp_path_factory.getbasetemp() / "flight-models")
     files: list[FillingDisk] = []

@@ -14,7 +14,8 @@ from mavrl_deploy.learning.expert import Expert, ExpertConfig, carrot, cell_cost
 from mavrl_deploy.learning.imitation import beta_for_round, fit_actor
 from mavrl_deploy.learning.train_config import ImitationConfig, from_dict, imitation_config, to_dict
 from sim_bridge.env import ARRIVED, RUNNING, EnvConfig, KinematicBatch, make_map_info
-from sim_bridge.world import World, generate_world
+from sim_bridge.world.generator import generate_world
+from sim_bridge.world.model import World
 
 
 def wall_with_gap(gap_x_m: float = 8.0) -> World:

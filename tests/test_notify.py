@@ -68,7 +68,7 @@ class NotifyListener:
 def sim_server(tmp_path):
     from mavrl_deploy.dryrun import free_udp_port
     from sim_bridge.server import SimServer
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     cfg = small_config()
     world = generate_world(1, obstacle_free=True)

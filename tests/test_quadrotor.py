@@ -168,7 +168,7 @@ def test_bad_input_is_named(airframe):
 
 
 def test_obstacle_contact_is_a_crash(airframe):
-    from sim_bridge.world import World
+    from sim_bridge.world.model import World
 
     world = World(cylinders_m=[[5.0, 0.0, 0.5, 5.0]], boxes_m=np.zeros((0, 7)), ellipsoids_m=np.zeros((0, 6)),
                   bounds_xy_m=(-20.0, 20.0, -20.0, 20.0), height_limit_m=10.0, start_enu_m=(0.0, 0.0, 0.0),

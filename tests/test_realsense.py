@@ -28,7 +28,7 @@ from mavrl_deploy.sensors.realsense import (  # noqa: E402
     read_device_calibration,
 )
 from sim_bridge.camera import DepthCamera, camera_pose  # noqa: E402
-from sim_bridge.world import generate_world  # noqa: E402
+from sim_bridge.world.generator import generate_world  # noqa: E402
 
 W, H, FPS = 848, 480, 30
 INTR = CameraIntrinsics(W, H, 421.75, 421.25, 425.25, 238.875)   # a unit's own numbers (exact in float32)

@@ -323,7 +323,7 @@ def test_bad_key_errors_never_show_the_key(cfg):
 def test_mavrl_sim_with_signing_key_answers_signed_commands_only(tmp_path):
     """`mavrl sim --signing-key FILE` as its own process: the first line says signing is on (not the key),
     an unsigned command gets nothing, a signed one gets a (signed) COMMAND_ACK."""
-    from sim_bridge.world import World
+    from sim_bridge.world.model import World
 
     world = tmp_path / "w.json"
     World(cylinders_m=[[4.0, 0.0, 0.4, 5.0]], boxes_m=np.zeros((0, 7)), ellipsoids_m=np.zeros((0, 6)),

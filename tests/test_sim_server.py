@@ -32,7 +32,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
 def small_world():
-    from sim_bridge.world import World
+    from sim_bridge.world.model import World
 
     # A tree 4 m ahead (east) of the start and a box to the left; open sky above.
     return World(cylinders_m=[[4.0, 0.0, 0.4, 5.0]], boxes_m=[[5.0, 3.0, 1.0, 0.5, 0.5, 1.0, 0.3]],

@@ -8,18 +8,11 @@ import numpy as np
 import pytest
 
 from mavrl_deploy.config import ConfigError, from_dict
-from sim_bridge.world import (
-    World,
-    WorldConfig,
-    WorldFormatError,
-    distance_to_obstacles,
-    enclose_in_hall,
-    generate_world,
-    main,
-    poisson_disc_xy,
-    segment_min_distance,
-    traversability,
-)
+from sim_bridge.world.cli import main
+from sim_bridge.world.generator import enclose_in_hall, generate_world, poisson_disc_xy
+from sim_bridge.world.model import World, WorldConfig, WorldFormatError
+from sim_bridge.world.sdf import distance_to_obstacles, segment_min_distance
+from sim_bridge.world.trav import traversability
 
 SQRT2 = math.sqrt(2.0)
 Z4, Z7, Z6 = np.zeros((0, 4)), np.zeros((0, 7)), np.zeros((0, 6))

@@ -28,7 +28,7 @@ ENERGY_DT_S = 0.1  # the policy period: both modes' trajectories are resampled t
 def occupancy_grid(world, z_m: float, half_width_m: float, cell_m: float) -> tuple[np.ndarray, float, float]:
     """(blocked (ny, nx) bool, x0, y0): cell (j, i) has centre (x0 + i cell, y0 + j cell) at height z_m and is
     blocked when its centre is closer than half_width_m to an obstacle (the drone's disc inflated into the map)."""
-    from sim_bridge.world import distance_to_obstacles
+    from sim_bridge.world.sdf import distance_to_obstacles
 
     if not (0.05 <= cell_m <= 1.0) or half_width_m < 0.0:
         raise ValueError(f"occupancy_grid: cell_m = {cell_m} (expected 0.05-1.0), half_width_m = {half_width_m} (>= 0)")

@@ -94,7 +94,7 @@ def plot_trial_paths(world, results: list, path: Path, title: str) -> None:
     plt = _plt()
     from matplotlib.collections import LineCollection
 
-    from sim_bridge.world import draw_world
+    from sim_bridge.world.plot import draw_world
 
     n = len(results)
     fig, axes = plt.subplots(1, n, figsize=(3.6 * n + 1.0, 4.8), squeeze=False)

@@ -135,8 +135,9 @@ class Backend:
 
 
 def group_trav(maps: list, grid_step_m: float = 2.0) -> dict[str, float]:
-    """Mean TRAV (m) of the maps of each group (sim_bridge.world.traversability on a 2 m grid: within ~10 % of 1 m)."""
-    from sim_bridge.world import generate_world, traversability
+    """Mean TRAV (m) of the maps of each group (sim_bridge.world.trav.traversability on a 2 m grid: within ~10 % of 1 m)."""
+    from sim_bridge.world.generator import generate_world
+    from sim_bridge.world.trav import traversability
 
     acc: dict[str, list[float]] = {}
     for m in maps:
@@ -205,7 +206,7 @@ def run_bench(cfg: BenchConfig, stacks: list[StackSpec], out_dir: Path, ray_addr
 def _plot_chosen(results: list[TrialResult], maps: list, out_dir: Path, mode: str, n: int) -> None:
     """Trial 0 of the first map of up to n groups spread from dense to sparse: every stack side by side."""
     from mavrl_deploy.benchmark import plots
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     firsts = list({m.group: m for m in reversed(maps)}.values())[::-1]
     firsts.sort(key=lambda m: m.group)

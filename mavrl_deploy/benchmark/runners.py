@@ -71,7 +71,7 @@ def reference_for(spec: TrialSpec) -> float:
 def _world(seed: int):
     key = ("world", seed)
     if key not in _CACHE:
-        from sim_bridge.world import generate_world
+        from sim_bridge.world.generator import generate_world
 
         _CACHE[key] = generate_world(int(seed))
     return _CACHE[key]
@@ -259,7 +259,7 @@ def fly_lockstep_from(cfg, world, goal_enu_m, policy, mpc, log_path: Path, start
 def run_trial_full(spec: TrialSpec, keep_trajectory: bool = True) -> TrialResult:
     """One trial through the deployment stack in lockstep (see the module docstring)."""
     from mavrl_deploy.safety import Phase
-    from sim_bridge.world import distance_to_obstacles
+    from sim_bridge.world.sdf import distance_to_obstacles
 
     _threads()
     t_wall = time.monotonic()

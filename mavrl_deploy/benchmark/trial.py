@@ -1,6 +1,6 @@
 """What a benchmark trial is: seeded maps grouped by Poisson radius (AvoidBench outdoor), goals, stacks, replay command.
 
-Maps are `sim_bridge.world.generate_world(seed)` with the radius the seed itself draws (r = 2.1 + 3.2u,
+Maps are `sim_bridge.world.generator.generate_world(seed)` with the radius the seed itself draws (r = 2.1 + 3.2u,
 AvoidBench's outdoor task), so `mavrl dry-run --world SEED --goal E N U` rebuilds the exact map of any
 trial. The benchmark scans seeds upward from `seed_base` (far from every training and evaluation seed range)
 and puts each map in one of `groups` equal radius bins over 2.1-5.3 m until every bin has `maps` maps;
@@ -115,7 +115,7 @@ class TrialSpec:
 
 def seed_radius_m(seed: int) -> float:
     """The Poisson radius generate_world(seed) draws (its first uniform: r = base + span u; the WorldConfig default)."""
-    from sim_bridge.world import WorldConfig
+    from sim_bridge.world.model import WorldConfig
 
     wc = WorldConfig()
     u = np.random.default_rng(seed).uniform()
@@ -131,7 +131,7 @@ def group_labels(cfg: BenchConfig) -> list[str]:
 def select_maps(cfg: BenchConfig, max_scan: int = 100_000) -> list[MapSpec]:
     """`maps` seeds per radius bin, scanning upward from seed_base (seeds whose map cannot place a start and a goal
     are skipped); ordered by group then seed."""
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     lo, hi = cfg.radius_range_m
     edges = np.linspace(lo, hi, cfg.groups + 1)
@@ -160,7 +160,8 @@ def select_maps(cfg: BenchConfig, max_scan: int = 100_000) -> list[MapSpec]:
 def trial_goal(world, map_seed: int, trial: int, clearance_m: float = 1.3, max_tries: int = 2000) -> np.ndarray:
     """Trial 0: the world's goal; trial k: a goal in the goal strip (WorldConfig goal_x_m, start y + goal_gap_y_m,
     altitude_m) at least clearance_m from every obstacle and inside the bounds, seeded by (map_seed, k)."""
-    from sim_bridge.world import WorldConfig, distance_to_obstacles
+    from sim_bridge.world.model import WorldConfig
+    from sim_bridge.world.sdf import distance_to_obstacles
 
     if trial == 0:
         return np.asarray(world.goal_enu_m, dtype=float)
@@ -177,7 +178,7 @@ def trial_goal(world, map_seed: int, trial: int, clearance_m: float = 1.3, max_t
 
 def build_trials(cfg: BenchConfig, stacks: list[StackSpec], maps: list[MapSpec] | None = None) -> list[TrialSpec]:
     """Every (stack, map, trial), stacks innermost so that a partial run covers every stack evenly."""
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     maps = maps if maps is not None else select_maps(cfg)
     out: list[TrialSpec] = []

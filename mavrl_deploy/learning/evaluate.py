@@ -6,7 +6,7 @@ episodes, every drone flying one episode with the deterministic policy (tanh of 
 env's arrival (within 0.4 m of the goal on every axis) without collision. Speed = path length / flight
 time per episode, averaged over all episodes of the group. AGV (AvoidBench) needs the A* reference path;
 sim_bridge.world has none yet, so `agv_straight_m_s` uses the straight start-goal distance (a lower bound
-of AGV) over successful episodes. TRAV is the 1 m-grid figure (sim_bridge.world.traversability).
+of AGV) over successful episodes. TRAV is the 1 m-grid figure (sim_bridge.world.trav.traversability).
 """
 
 from __future__ import annotations
@@ -70,7 +70,8 @@ def evaluate_checkpoint(ckpt_dir: Path, cfg: EvalConfig, out_dir: Path | None = 
     torch.set_num_threads(threads)
     env_cfg = env_cfg or EnvConfig(max_episode_s=cfg.max_episode_s)
     vae, memory, actor, ck = load_checkpoint(ckpt_dir)
-    from sim_bridge.world import generate_world, traversability
+    from sim_bridge.world.generator import generate_world
+    from sim_bridge.world.trav import traversability
 
     t0 = time.monotonic()
     per_map = math.ceil(cfg.episodes_per_group / cfg.maps_per_group)

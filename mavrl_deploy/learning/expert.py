@@ -67,8 +67,8 @@ class ClearanceGrid:
         return i, j
 
 
-def clearance_grid(world, cfg: ExpertConfig) -> ClearanceGrid:  # noqa: ANN001 - sim_bridge.world.World
-    from sim_bridge.world import distance_to_obstacles
+def clearance_grid(world, cfg: ExpertConfig) -> ClearanceGrid:  # noqa: ANN001 - sim_bridge.world.model.World
+    from sim_bridge.world.sdf import distance_to_obstacles
 
     bx0, bx1, by0, by1 = (float(v) for v in np.asarray(world.bounds_xy_m, dtype=float).reshape(-1))
     xs = np.arange(bx0 + 0.5 * cfg.cell_m, bx1, cfg.cell_m)
@@ -267,7 +267,7 @@ class Expert:
         self._grids: dict[int, tuple[object, ClearanceGrid, np.ndarray]] = {}
         self._fields: dict[int, tuple[object, bytes, GoalField]] = {}
 
-    def _grid(self, world) -> tuple[ClearanceGrid, np.ndarray]:  # noqa: ANN001 - sim_bridge.world.World
+    def _grid(self, world) -> tuple[ClearanceGrid, np.ndarray]:  # noqa: ANN001 - sim_bridge.world.model.World
         hit = self._grids.get(id(world))
         if hit is None or hit[0] is not world:
             if len(self._grids) > 8:

@@ -198,14 +198,14 @@ def parity_sequences(n_sequences: int = PARITY_SEQUENCES, steps: int = PARITY_ST
                      ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Rendered depth (steps, 256, 256) uint8 and x_t (steps, 7) float32 along flights through simulated forests.
 
-    Each sequence is a forest (sim_bridge.world.generate_world) flown from its start towards its goal at
+    Each sequence is a forest (sim_bridge.world.generator.generate_world) flown from its start towards its goal at
     up to 3 m/s with a weaving yaw, imaged by the training camera through the training preprocessing
     (sim_bridge.env.render_depth_u8: stereo error model and invalid pixels included), so the networks see
     the inputs they fly on, and the LSTM state sweeps through a real 20 s history.
     """
     from mavrl_deploy.observation import compute_x_t_from_world_velocity
     from sim_bridge.env import render_depth_u8
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     out = []
     dt = float(POLICY_PERIOD_S)

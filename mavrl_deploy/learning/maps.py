@@ -15,7 +15,7 @@ EVAL_SEED_BASE = 1_000_000
 
 def make_map(seed: int, radius_m: float | None, cfg: EnvConfig, map_id: int | None = None) -> MapInfo:
     """A world with Poisson-disc radius radius_m (None: obstacle-free, stage 1) and its TRAV."""
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     if radius_m is None:
         world = generate_world(int(seed), obstacle_free=True)
