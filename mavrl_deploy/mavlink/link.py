@@ -6,7 +6,8 @@ Contract for the flight loop:
   resends unacknowledged commands and returns one `Telemetry` snapshot per message that changed it.
   Call it every tick (>= 50 Hz). It raises nothing: malformed bytes, wrongly signed or unsigned
   messages (when signing is on), messages from other system ids and read errors are counted in
-  `stats`.
+  `stats`. A `udpin` link locks to the autopilot's address (peer_lock.py: the sender of the first
+  valid heartbeat from the target system), sends only there, and drops and counts everyone else.
 - `send_attitude_thrust()` / `send_rate_thrust()` / `send_position_target()` stream setpoints; PX4 needs them at >= 2 Hz
   (COM_OF_LOSS_T = 1 s, docs/px4.md), ArduPilot within GUID_TIMEOUT (3 s). They never raise and
   never transmit a non-finite number.
@@ -35,6 +36,7 @@ from mavrl_deploy.mavlink.dialects import ArduPilotDialect, Px4Dialect, make_dia
 from mavrl_deploy.mavlink.errors import HeartbeatTimeout, MavlinkError
 from mavrl_deploy.mavlink.modes import FlightMode
 from mavrl_deploy.mavlink.parser import TelemetryParser
+from mavrl_deploy.mavlink.peer_lock import PeerLock
 from mavrl_deploy.mavlink.signing import install_strict_check, load_signing_key
 from mavrl_deploy.mavlink.telemetry import LinkStats, Telemetry
 from mavrl_deploy.mavlink.wire import mav_cmd_name, mavlink, mavutil
@@ -84,6 +86,12 @@ class MavlinkLink:
         # more would then swallow the autopilot's next datagrams. We parse datagram by datagram.
         self._udp = isinstance(connection, mavutil.mavudp) and all(
             hasattr(connection.mav, a) for a in ("buf", "buf_index", "expected_length", "have_prefix_error"))
+        # udpin: pymavlink would remember every sender and send to all of them; we lock to the autopilot's.
+        self._peer_lock = PeerLock(cfg.target_system) if self._udp and getattr(connection, "udp_server", False) \
+            else None
+        self._datagram_addr = None               # the sender of the datagram being parsed (udpin)
+        if self._peer_lock is not None:
+            self._conn.write = self._write_to_autopilot
         self.stats = LinkStats()
         self._parser = TelemetryParser(cfg.target_system, cfg.target_component, cfg.autopilot, self.stats)
         self._parser.set_our_ids(cfg.source_system, cfg.source_component)
@@ -179,6 +187,16 @@ class MavlinkLink:
                 break
             if msg is None:
                 break
+            lock = self._peer_lock
+            if lock is not None:
+                was = lock.locks
+                if not lock.accepts(msg, self._datagram_addr, self._clock.now()):
+                    self.stats.foreign_address += 1
+                    mtype = msg.get_type()
+                    if mtype == "BAD_DATA" or mtype.startswith("UNKNOWN") or msg.get_srcSystem() != self.cfg.target_system:
+                        self._parser.handle(msg, self._clock.now())   # counted by kind; never changes telemetry
+                    continue
+                self.stats.peer_locks += lock.locks - was
             try:
                 changed = self._parser.handle(msg, self._clock.now())
             except Exception:  # a message whose fields break our decoding is malformed input, not a crash
@@ -414,13 +432,29 @@ class MavlinkLink:
                 mav.buf_index = 0
                 mav.expected_length = mavlink.HEADER_LEN_V1 + 2
                 mav.have_prefix_error = False
-            data = self._conn.recv()
+            data = self._conn.recv() if self._peer_lock is None else self._recv_addressed()
             if not data:
                 return None
             msg = mav.parse_char(data)
             if msg is not None:
                 self._conn.post_message(msg)
                 return msg
+
+    def _recv_addressed(self) -> bytes:
+        """udpin: the next datagram, its sender kept for the peer lock; b"" once none is left. Our own recvfrom, so
+        pymavlink's list of every sender is never filled."""
+        try:
+            data, self._datagram_addr = self._conn.port.recvfrom(65535)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return b""
+        return data
+
+    def _write_to_autopilot(self, buf) -> None:
+        """udpin: every message we send goes to the locked autopilot address only; before the lock (no autopilot
+        heartbeat accepted yet: we send nothing but our heartbeat and what a caller asks), to the last sender."""
+        addr = self._peer_lock.address or self._datagram_addr
+        if addr is not None:
+            self._conn.port.sendto(buf, addr)
 
     def _keep(self, snapshots: list[Telemetry]) -> None:
         """Hold what a blocking call polled, so the caller's next poll() still gets it (bounded)."""

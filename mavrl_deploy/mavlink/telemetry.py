@@ -80,6 +80,8 @@ class LinkStats:
     sent: int = 0
     send_errors: int = 0
     nonfinite_setpoints: int = 0        # setpoints refused because a field was NaN/inf
+    foreign_address: int = 0            # udpin: datagrams / messages not from the autopilot's address: dropped
+    peer_locks: int = 0                 # udpin: times the link locked to an autopilot address (peer_lock.py)
 
     def as_dict(self) -> dict:
         d = {k: v for k, v in self.__dict__.items() if k != "foreign_system_ids"}
