@@ -63,7 +63,7 @@ def cpu_steal_jiffies() -> tuple[int, int] | None:
 def avoid_tick_ms(log_path: Path, field: str = "tick_ms") -> list[float]:
     """`field` (tick_ms, or cpu_ms) of every /loop_timing message between takeoff_done and the end of the avoid
     phase (the first transition out of it)."""
-    from mavrl_deploy.flightlog import FlightLogReader
+    from mavrl_deploy.flightlog.reader import FlightLogReader
 
     with FlightLogReader(log_path) as reader:
         events = list(reader.events())

@@ -84,7 +84,7 @@ def fly_one(job: tuple[str, int, float, str, str]) -> dict:
 
     torch.set_num_threads(1)
     from mavrl_deploy.dryrun import fly_lockstep, load_policy_and_mpc, summarize
-    from mavrl_deploy.flightlog import FlightLogReader
+    from mavrl_deploy.flightlog.reader import FlightLogReader
 
     cfg = shifted_config(domain)
     world = shifted_world(domain, seed, radius)

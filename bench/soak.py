@@ -96,7 +96,7 @@ def run_soak(minutes: float, *, cfg=None, model_dir: str | Path = "models/defaul
     Logs go to logs_dir (kept) or a temporary folder (removed)."""
     from mavrl_deploy.config import load_sim_config
     from mavrl_deploy.dryrun import dry_run, fly_lockstep, load_policy_and_mpc, summarize
-    from mavrl_deploy.flightlog import FlightLogReader
+    from mavrl_deploy.flightlog.reader import FlightLogReader
 
     cfg = cfg or load_sim_config()
     policy, mpc = load_policy_and_mpc(cfg, model_dir)

@@ -10,7 +10,7 @@ at u = 1 (an extrapolation unless the flight reached high thrust). The quadratic
 supports it: the commanded thrust must span at least `QUAD_MIN_SPAN` and b must be significant (|b| > 3 standard
 errors) with a curve that rises on [0, 1]; otherwise the fit is linear (b = 0).
 
-Inputs from an MCAP flight log (flightlog.py): /setpoint thrust_norm (what was sent) held between setpoints and
+Inputs from an MCAP flight log (flightlog/): /setpoint thrust_norm (what was sent) held between setpoints and
 passed through the motor lag (first order, airframe.motor_time_constant_s), and /telemetry velocity (world ENU)
 and attitude; a_up is the central difference of the vertical velocity over its measurement times (pos_t_s).
 Only airborne samples count (telemetry landed_state IN_AIR where the autopilot reports it, else higher than
@@ -179,7 +179,8 @@ def lagged_command(t_cmd_s: np.ndarray, u_cmd: np.ndarray, t_query_s: np.ndarray
 
 def hover_samples_from_log(path: str | Path, motor_time_constant_s: float = 0.03) -> HoverSamples:
     """Read /setpoint and /telemetry from an MCAP flight log into airborne `HoverSamples`."""
-    from mavrl_deploy.flightlog import MPC_SETPOINT_KINDS, FlightLogReader
+    from mavrl_deploy.flightlog.format import MPC_SETPOINT_KINDS
+    from mavrl_deploy.flightlog.reader import FlightLogReader
 
     t_cmd, u_cmd, tm = [], [], []
     with FlightLogReader(path) as reader:

@@ -322,7 +322,7 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
     where the vehicle settles (hovering in the autopilot's failsafe mode, or landed). The sim is closed.
     start_yaw_enu_rad: the sim drone boots with this heading (0 = facing east); log_kind: the log's metadata kind.
     """
-    from mavrl_deploy.flightlog import FlightLogWriter
+    from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.sensors.sim import LockstepDepthSource
     from sim_bridge.lockstep import LockstepSim
@@ -373,7 +373,7 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
     in already loaded (benchmarks fly many maps with one). Writes flight.mcap, summary.json, trajectory.png,
     sim.log, sim.pid and world.json to out_dir.
     """
-    from mavrl_deploy.flightlog import FlightLogWriter
+    from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.sensors.sim import SimCameraSource, telemetry_boot_offset
 

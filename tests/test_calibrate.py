@@ -22,7 +22,7 @@ from mavrl_deploy.calibrate import (
 from mavrl_deploy.cli import main
 from mavrl_deploy.clock import ManualClock
 from mavrl_deploy.config import SIM_CONFIG_PATH, load_config, load_sim_config
-from mavrl_deploy.flightlog import FlightLogWriter
+from mavrl_deploy.flightlog.writer import FlightLogWriter
 from mavrl_deploy.frames import quat_to_euler_zyx, rates_flu_to_frd
 from mavrl_deploy.mavlink.modes import LandedState, decode_mode
 from mavrl_deploy.mavlink.telemetry import Telemetry

@@ -22,7 +22,9 @@ from test_flight import build_models, mission_goal, small_config
 
 from mavrl_deploy.config import PACKAGE_ROOT, load_config
 from mavrl_deploy.dryrun import config_to_toml
-from mavrl_deploy.flightlog import MPC_SETPOINT_KINDS, TOPICS, FlightLogReader
+from mavrl_deploy.flightlog.format import MPC_SETPOINT_KINDS
+from mavrl_deploy.flightlog.reader import FlightLogReader
+from mavrl_deploy.flightlog.schemas import TOPICS
 
 
 @pytest.fixture(scope="session")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from test_flight import build_models, load_parts, mission_goal, small_config
 
-from mavrl_deploy.flightlog import FlightLogReader
+from mavrl_deploy.flightlog.reader import FlightLogReader
 from mavrl_deploy.safety import Phase
 
 pytestmark = pytest.mark.integration

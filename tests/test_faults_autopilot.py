@@ -18,7 +18,8 @@ from __future__ import annotations
 import pytest
 from test_faults_harness import assert_safe_end, build_models, fly_faulted, load_parts, report, small_config
 
-from mavrl_deploy.flightlog import MPC_SETPOINT_KINDS, FlightLogReader
+from mavrl_deploy.flightlog.format import MPC_SETPOINT_KINDS
+from mavrl_deploy.flightlog.reader import FlightLogReader
 from mavrl_deploy.safety import Phase
 
 pytestmark = pytest.mark.integration

@@ -32,7 +32,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from test_flight import build_models, load_parts, mission_goal, small_config  # noqa: E402
 
-from mavrl_deploy.flightlog import FlightLogReader  # noqa: E402
+from mavrl_deploy.flightlog.reader import FlightLogReader  # noqa: E402
 from mavrl_deploy.safety import Phase  # noqa: E402
 
 INJECT_AFTER_S = 1.0        # into the avoid phase, as tests/test_failsafes.py
@@ -215,7 +215,7 @@ def fly_faulted(cfg, world, model_dir, tmp_path, inject=None, *, ahead_m: float 
     the sim keeps running settle_s after the loop ends, nobody commanding, and is then closed."""
     from mavrl_deploy.dryrun import LockstepClock, free_udp_port
     from mavrl_deploy.flight import FlightLoop
-    from mavrl_deploy.flightlog import FlightLogWriter
+    from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.sensors.sim import LockstepDepthSource
     from sim_bridge.lockstep import LockstepSim

@@ -25,7 +25,7 @@ import pytest
 from test_faults_harness import build_models, mission_goal, report, small_config
 
 from mavrl_deploy.config import PACKAGE_ROOT
-from mavrl_deploy.flightlog import FlightLogReader
+from mavrl_deploy.flightlog.reader import FlightLogReader
 
 pytestmark = pytest.mark.integration
 AVOID_BEFORE_SIGNAL_S = 1.5

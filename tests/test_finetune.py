@@ -35,7 +35,7 @@ def write_log(path: Path, world_seed: int, ticks: int = TICKS, camera: dict = SM
     depth_rate_hz by the writer), its /depth/input (logged whenever depth_rate_hz > 0) and /x_t."""
     from mavrl_deploy.clock import ManualClock
     from mavrl_deploy.depth import preprocess_depth
-    from mavrl_deploy.flightlog import FlightLogWriter
+    from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.frames import quat_from_euler_zyx
     from mavrl_deploy.observation import compute_x_t_from_world_velocity
     from sim_bridge.camera_stream import SimDepthCamera
@@ -108,7 +108,7 @@ def spec():
 
 
 def test_log_reads_as_the_daemon_fed_it(logs):
-    from mavrl_deploy.flightlog import FlightLogReader
+    from mavrl_deploy.flightlog.reader import FlightLogReader
     from mavrl_deploy.learning.finetune import read_flight_log
 
     seq = read_flight_log(logs[0], spec(), 7, tiny())

@@ -24,7 +24,9 @@ import numpy as np
 import pytest
 
 from mavrl_deploy.config import DroneConfig, load_sim_config
-from mavrl_deploy.flightlog import MPC_SETPOINT_KINDS, TOPICS, FlightLogReader
+from mavrl_deploy.flightlog.format import MPC_SETPOINT_KINDS
+from mavrl_deploy.flightlog.reader import FlightLogReader
+from mavrl_deploy.flightlog.schemas import TOPICS
 
 # 212x120 keeps the D435i's 848x480 aspect and field of view at 1/16 of the pixels: the lockstep renders
 # every frame in the test's thread, and the stock camera would cost ~30 ms a frame on this machine.

@@ -1,4 +1,4 @@
-"""flightlog.py: real MCAP files, read back with mcap's own readers and ours; a writer process killed with SIGKILL,
+"""mavrl_deploy/flightlog/: real MCAP files, read back with mcap's own readers and ours; a writer process killed with SIGKILL,
 a writer hitting a file-size limit and /dev/full, and empty, truncated and corrupted files."""
 
 from __future__ import annotations
@@ -25,7 +25,10 @@ from mcap.reader import NonSeekingReader, make_reader
 from mavrl_deploy.clock import ManualClock
 from mavrl_deploy.config import LoggingConfig
 from mavrl_deploy.estimator import StateEstimate
-from mavrl_deploy.flightlog import SCHEMAS, TOPICS, FlightLogError, FlightLogReader, FlightLogWriter
+from mavrl_deploy.flightlog.format import FlightLogError
+from mavrl_deploy.flightlog.reader import FlightLogReader
+from mavrl_deploy.flightlog.schemas import SCHEMAS, TOPICS
+from mavrl_deploy.flightlog.writer import FlightLogWriter
 from mavrl_deploy.mavlink.modes import LandedState, decode_mode
 from mavrl_deploy.mavlink.telemetry import Telemetry
 from mavrl_deploy.records import D435I_640X480, D435I_848X480, DepthFrame, PolicyAction, RateThrustCommand
@@ -234,7 +237,7 @@ _CHILD = textwrap.dedent("""
     from dataclasses import replace
     from mavrl_deploy.clock import MonotonicClock
     from mavrl_deploy.config import LoggingConfig
-    from mavrl_deploy.flightlog import FlightLogWriter
+    from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.records import DepthFrame, D435I_848X480
     mode, path = sys.argv[1], sys.argv[2]
     if mode == "fsize":
@@ -458,7 +461,8 @@ def test_images_are_encoded_by_hand_exactly_as_json_would(tmp_path):
     """_raw_image builds the JSON around sliced base64 (GIL-friendly); the bytes parse to what json.dumps would write."""
     import base64
 
-    from mavrl_deploy.flightlog import B64_SLICE_BYTES, _raw_image
+    from mavrl_deploy.flightlog.encoding import raw_image as _raw_image
+    from mavrl_deploy.flightlog.format import B64_SLICE_BYTES
 
     img = _depth(3, 1.25).depth_mm
     assert img.nbytes > 4 * B64_SLICE_BYTES                   # several slices
@@ -527,7 +531,7 @@ def test_disk_full_in_flight_stops_logging_with_an_event_and_the_flight_goes_on(
     from test_failsafes import assert_safe_end, fly_with_fault
     from test_flight import build_models, small_config
 
-    from mavrl_deploy import flightlog
+    from mavrl_deploy.flightlog import writer as flightlog
     from sim_bridge.world.generator import generate_world
 
     models = build_models(tmp_path_factory.getbasetemp() / "flight-models")

@@ -34,7 +34,9 @@ from mavrl_deploy.clock import ManualClock, MonotonicClock  # noqa: E402
 from mavrl_deploy.config import LoggingConfig, load_sim_config  # noqa: E402
 from mavrl_deploy.dryrun import free_udp_port as _free_udp_port  # below the ephemeral range
 from mavrl_deploy.estimator import StateEstimate  # noqa: E402
-from mavrl_deploy.flightlog import FlightLogError, FlightLogReader, FlightLogWriter  # noqa: E402
+from mavrl_deploy.flightlog.format import FlightLogError  # noqa: E402
+from mavrl_deploy.flightlog.reader import FlightLogReader  # noqa: E402
+from mavrl_deploy.flightlog.writer import FlightLogWriter  # noqa: E402
 from mavrl_deploy.mavlink.link import MavlinkLink  # noqa: E402
 from mavrl_deploy.mavlink.modes import LandedState, decode_mode  # noqa: E402
 from mavrl_deploy.mavlink.telemetry import Telemetry  # noqa: E402

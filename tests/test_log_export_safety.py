@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 from conftest import REPO_ROOT
 
-from mavrl_deploy.flightlog import MCAP_MAGIC, FlightLogReader
+from mavrl_deploy.flightlog.format import MCAP_MAGIC
+from mavrl_deploy.flightlog.reader import FlightLogReader
 
 
 @pytest.fixture(scope="module")

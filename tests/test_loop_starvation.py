@@ -17,7 +17,8 @@ from test_flight import build_models, small_config
 
 from mavrl_deploy.config import FlightConfig
 from mavrl_deploy.flight import StarvationMonitor
-from mavrl_deploy.flightlog import MPC_SETPOINT_KINDS, FlightLogReader
+from mavrl_deploy.flightlog.format import MPC_SETPOINT_KINDS
+from mavrl_deploy.flightlog.reader import FlightLogReader
 from mavrl_deploy.safety import Phase
 
 DELAY_S = 0.03           # every tick held 30 ms: 3 periods at 100 Hz, the loop manages ~33 Hz

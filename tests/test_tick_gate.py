@@ -4,7 +4,8 @@ import threading
 import time
 
 from mavrl_deploy.clock import MonotonicClock
-from mavrl_deploy.flightlog import FlightLogReader, FlightLogWriter
+from mavrl_deploy.flightlog.reader import FlightLogReader
+from mavrl_deploy.flightlog.writer import FlightLogWriter
 from mavrl_deploy.tick_gate import TickGate
 
 

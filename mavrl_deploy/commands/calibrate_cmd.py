@@ -112,7 +112,7 @@ def _hover(args: argparse.Namespace) -> int:
         plot_hover_fit,
     )
     from mavrl_deploy.config import AirframeConfig, load_drone_config
-    from mavrl_deploy.flightlog import FlightLogError
+    from mavrl_deploy.flightlog.format import FlightLogError
 
     cfg = load_drone_config(args.config) if args.config else None
     af = cfg.airframe if cfg is not None else AirframeConfig()

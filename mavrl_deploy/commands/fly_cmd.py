@@ -60,7 +60,8 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.clock import MonotonicClock
     from mavrl_deploy.config import load_drone_config
     from mavrl_deploy.flight import FlightLoop
-    from mavrl_deploy.flightlog import FlightLogError, FlightLogWriter, default_log_path
+    from mavrl_deploy.flightlog.format import FlightLogError
+    from mavrl_deploy.flightlog.writer import FlightLogWriter, default_log_path
     from mavrl_deploy.manifest import ManifestError
     from mavrl_deploy.mavlink.errors import MavlinkError
     from mavrl_deploy.mavlink.link import MavlinkLink

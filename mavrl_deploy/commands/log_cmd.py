@@ -33,7 +33,8 @@ _IMAGE_TOPICS = ("/depth", "/depth/input", "/reconstruction")
 
 
 def _open(path: str):
-    from mavrl_deploy.flightlog import FlightLogError, FlightLogReader
+    from mavrl_deploy.flightlog.format import FlightLogError
+    from mavrl_deploy.flightlog.reader import FlightLogReader
 
     try:
         return FlightLogReader(path)

@@ -3,7 +3,7 @@
 The paper crossed the sim-to-real gap by fine-tuning the VAE and the LSTM on real depth and keeping the
 policy. `run_finetune` does that over MCAP flight logs:
 
-1. Read every log through `flightlog.FlightLogReader` (tolerant of truncated/damaged files): the policy
+1. Read every log through `flightlog.reader.FlightLogReader` (tolerant of truncated/damaged files): the policy
    ticks (/x_t, stamped with the exposure time of the frame the daemon used) give the timeline. A tick's
    image is its raw /depth frame run through `depth.preprocess_depth` with the MODEL's preprocessing spec
    (the function and parameters the daemon feeds the encoder with); where /depth's rate limit left that
@@ -154,7 +154,8 @@ def read_flight_log(path: str | Path, spec, state_dim: int, cfg: FinetuneConfig 
     A truncated or damaged log gives its readable part with a warning.
     """
     from mavrl_deploy.depth import preprocess_depth
-    from mavrl_deploy.flightlog import FlightLogError, FlightLogReader
+    from mavrl_deploy.flightlog.format import FlightLogError
+    from mavrl_deploy.flightlog.reader import FlightLogReader
     from mavrl_deploy.manifest import sha256_file
 
     path = Path(path)
