@@ -105,7 +105,8 @@ def kinematic_success(checkpoint: Path, worlds: list, episodes: int) -> float:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--maps", type=int, default=20, help="seeded maps (default 20)")
-    ap.add_argument("--model", default="models/default", help="exported model folder (default models/default)")
+    ap.add_argument("--model", default=None, help="exported model folder, relative to the working directory "
+                                               "(default: the package's models/default)")
     ap.add_argument("--checkpoint", default=None, help="torch checkpoint for the kinematic figure (default MODEL/torch)")
     ap.add_argument("--radius", nargs=2, type=float, default=(4.0, 5.0), metavar=("LO", "HI"),
                     help="Poisson radius range in m (default 4 5: medium clutter)")
@@ -122,10 +123,11 @@ def main(argv: list[str] | None = None) -> int:
 
     from mavrl_deploy.config import load_sim_config
     from mavrl_deploy.dryrun import DryRunError, dry_run, load_policy_and_mpc, lockstep_config, resolve_model
+    from mavrl_deploy.model_location import model_dir_for
     from sim_bridge.world.generator import generate_world
 
     try:
-        model_dir = resolve_model(args.model)
+        model_dir = resolve_model(model_dir_for(args.model, "models/default"))
     except DryRunError as exc:
         print(f"dry_run_success: {exc}", file=sys.stderr)
         return 2

@@ -34,6 +34,7 @@ import numpy as np
 from mavrl_deploy.clock import MonotonicClock
 from mavrl_deploy.config import PACKAGE_ROOT, DroneConfig
 from mavrl_deploy.flight import FlightLoop, FlightResult
+from mavrl_deploy.model_location import model_metadata
 
 # The sim process needs a few seconds to import, build its camera child and compile (cached) the ray caster.
 SIM_START_TIMEOUT_S = 90.0
@@ -255,26 +256,37 @@ def plot_trajectory(world, result: FlightResult, goal_enu_m, path: str | Path, t
 
 
 def resolve_model(model_dir: str | Path) -> Path:
-    """The model folder: a relative path against the working directory when it holds a model there (a clone,
-    `pip install .`), else against the package root (PolicyConfig.model_dir's rule); DryRunError if absent."""
+    """The model folder by PolicyConfig.model_dir's rule (an absolute path as is, a relative one against the
+    package root; commands make --model absolute first: model_location.py); DryRunError if absent."""
     from mavrl_deploy.policy import resolve_model_dir
 
-    local = Path(model_dir)
-    path = local.resolve() if (local / "manifest.json").is_file() else resolve_model_dir(model_dir)
+    path = resolve_model_dir(model_dir)
     if not (path / "manifest.json").is_file():
         raise DryRunError(MODEL_MISSING_HELP.format(path=path))
     return path
 
 
-def load_policy_and_mpc(cfg: DroneConfig, model_dir: str | Path):
+def _model_metadata(policy) -> dict[str, str]:
+    """The log's model entries; none for a policy that is not a model folder (the reactive baseline, test doubles)."""
+    model_dir = getattr(policy, "model_dir", None)
+    if model_dir is None or not (Path(model_dir) / "manifest.json").is_file():
+        return {}
+    return model_metadata(model_dir)
+
+
+def load_policy_and_mpc(cfg: DroneConfig, model_dir: str | Path, print_fn=None):
     """(OnnxPolicy, AccelMpc): load and warm up the model, build (or load the cached) MPC; a model that does not fit
-    the config (model_fit.py: policy period, action scale, depth preprocessing) is a ModelConfigMismatch."""
+    the config (model_fit.py: policy period, action scale, depth preprocessing) is a ModelConfigMismatch; print_fn
+    gets the line naming the model loaded and its manifest's sha256."""
     from mavrl_deploy.model_fit import check_model_fits_config
+    from mavrl_deploy.model_location import describe_model
     from mavrl_deploy.mpc import AccelMpc
     from mavrl_deploy.policy import OnnxPolicy
 
     policy = OnnxPolicy.load(resolve_model(model_dir), cfg.policy)
     check_model_fits_config(policy.manifest, cfg, str(policy.model_dir))
+    if print_fn is not None:
+        print_fn(describe_model(policy.model_dir))
     return policy, AccelMpc(cfg.airframe, cfg.mpc)
 
 
@@ -333,7 +345,8 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
         clock = LockstepClock(sim)
         link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{port}"), clock)
         depth = LockstepDepthSource(sim) if depth_source_factory is None else depth_source_factory(sim)
-        writer = FlightLogWriter(log_path, clock, cfg.logging, metadata={"kind": log_kind, "config": cfg.name})
+        writer = FlightLogWriter(log_path, clock, cfg.logging, metadata={"kind": log_kind, "config": cfg.name,
+                                                                          **_model_metadata(policy)})
         loop = FlightLoop(cfg, link, depth, policy, mpc, writer, clock, goal_enu_m, notifier=notifier)
         for hook in hooks:
             clock.hooks.append(lambda t, h=hook: h(loop, sim, t))
@@ -379,7 +392,7 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
 
     goal = np.asarray(world.goal_enu_m if goal_enu_m is None else goal_enu_m, dtype=float)
     if policy is None or mpc is None:
-        policy, mpc = load_policy_and_mpc(cfg, model_dir if model_dir is not None else cfg.policy.model_dir)
+        policy, mpc = load_policy_and_mpc(cfg, model_dir if model_dir is not None else cfg.policy.model_dir, print_fn)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     world_path, config_path = out / "world.json", out / "sim_config.toml"
@@ -408,7 +421,8 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
             raise
         writer = FlightLogWriter(log_path, clock, cfg.logging,
                                  metadata={"kind": "dry-run", "config": cfg.name, "world_seed": str(world.seed),
-                                           "goal_enu_m": json.dumps(goal.tolist()), "model": str(policy.model_dir)})
+                                           "goal_enu_m": json.dumps(goal.tolist()),
+                                           **_model_metadata(policy)})
         loop = FlightLoop(cfg, link, depth, policy, mpc, writer, clock, goal, notifier=notifier)
         previous = signal.getsignal(signal.SIGTERM) if _main_thread() else None
         if previous is not None:
@@ -453,7 +467,7 @@ def dry_run_lockstep(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m
     goal = np.asarray(world.goal_enu_m if goal_enu_m is None else goal_enu_m, dtype=float)
     cfg = lockstep_config(cfg)
     if policy is None or mpc is None:
-        policy, mpc = load_policy_and_mpc(cfg, model_dir if model_dir is not None else cfg.policy.model_dir)
+        policy, mpc = load_policy_and_mpc(cfg, model_dir if model_dir is not None else cfg.policy.model_dir, print_fn)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     world.save(out / "world.json")

@@ -315,6 +315,10 @@ def _check_not_writable_by_others(path: Path, st: os.stat_result, what: str) -> 
     if st.st_mode & stat.S_IWOTH:
         raise ManifestError(f"{path}: {what} is writable by every user (mode {stat.S_IMODE(st.st_mode):04o}); "
                             f"run `chmod o-w {path}` (whoever can write the model can steer the drone)")
+    if st.st_mode & stat.S_IWGRP:
+        raise ManifestError(f"{path}: {what} is writable by its group (gid {st.st_gid}, mode "
+                            f"{stat.S_IMODE(st.st_mode):04o}); run `chmod -R g-w` on the model folder (whoever can "
+                            "write the model can steer the drone)")
     if hasattr(os, "getuid") and st.st_uid not in (0, os.getuid()):
         raise ManifestError(f"{path}: {what} is owned by uid {st.st_uid}, not by you (uid {os.getuid()}) or root; "
                             f"refusing a model another user can rewrite")
@@ -412,6 +416,24 @@ def check_contract(m: Manifest, where: str = MANIFEST_FILE) -> None:
             if have != need:
                 raise ManifestError(f"{where}: graphs.{role}.{kind} are {_fmt(have)}; this mavrl runs "
                                     f"{_fmt(need)} (memory z={m.memory.z_dim}, hidden={m.memory.hidden_dim})")
+    check_depth_preprocessing(m, where)
+
+
+def check_depth_preprocessing(m: Manifest, where: str = MANIFEST_FILE) -> None:
+    """depth_preprocessing is a valid DepthPreprocessSpec whose image size is the encoder's input, so a bad one is
+    refused at load rather than at the first frame in flight; ManifestError naming the field otherwise."""
+    from mavrl_deploy.depth import DepthPreprocessSpec  # depth imports cv2: only when a model is checked
+
+    try:
+        spec = DepthPreprocessSpec.from_dict(m.depth_preprocessing, f"{where}: depth_preprocessing")
+    except (ValueError, TypeError) as exc:
+        raise ManifestError(str(exc)) from None
+    encoder = m.graphs.get("encoder")
+    if encoder is not None and encoder.inputs and len(encoder.inputs[0].shape) == 4:
+        hw = tuple(encoder.inputs[0].shape[2:])
+        if hw != (spec.size_px, spec.size_px):
+            raise ManifestError(f"{where}: depth_preprocessing.size_px = {spec.size_px} but the encoder reads "
+                                f"{hw[0]}x{hw[1]} images (graphs.encoder.inputs)")
 
 
 def _fmt(specs: tuple[TensorSpec, ...]) -> str:

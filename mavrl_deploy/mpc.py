@@ -44,6 +44,7 @@ import math
 import os
 import platform
 import shutil
+import stat
 import subprocess
 import sys
 import tempfile
@@ -568,6 +569,23 @@ def _cache_root() -> Path:
     return Path(base) / "mavrl" / "mpc"
 
 
+def cache_problem(path: Path, what: str) -> str | None:
+    """Why `path` may not hold code we load with ctypes (None if it may): it must belong to this user or root
+    and be writable by nobody else, or another user could swap the library the flight loop calls."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        return f"cannot inspect {what} {path}: {exc.strerror}"
+    if hasattr(os, "getuid") and st.st_uid not in (0, os.getuid()):
+        return f"{what} {path} is owned by uid {st.st_uid}, not by this user (uid {os.getuid()}) or root"
+    if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        return (f"{what} {path} is writable by other users (mode {stat.S_IMODE(st.st_mode):04o}); "
+                f"run `chmod go-w {path}`")
+    return None
+
+
 # MpcConfig fields that only the Python side of a tick reads, and airframe fields the MPC does not use (the
 # thrust curve comes from hover_thrust and thrust_to_weight): changing them needs no new code.
 _RUNTIME_ONLY_FIELDS = frozenset({"solve_deadline_ms", "reference_period_s", "codegen", "fallback_attitude_gain_per_s"})
@@ -605,7 +623,7 @@ def _compile(func, so_path: Path) -> str | None:
     if cc is None:
         return "no C compiler (gcc/cc) on PATH"
     casadi_dir = Path(ca.__file__).resolve().parent
-    so_path.parent.mkdir(parents=True, exist_ok=True)
+    so_path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=so_path.parent) as tmp:
         gen = ca.CodeGenerator(f"{func.name()}.c")
         gen.add(func)
@@ -692,8 +710,8 @@ def _build(airframe: AirframeConfig, mpc: MpcConfig,
     if mpc.codegen:
         root = Path(codegen_dir) if codegen_dir is not None else _cache_root()
         candidate = root / f"mavrl_mpc_{problem_key(airframe, mpc)}.so"
-        err = None
-        if not candidate.exists():
+        err = cache_problem(root, "the MPC cache folder") or cache_problem(candidate, "the compiled MPC")
+        if err is None and not candidate.exists():
             t0 = time.perf_counter()
             try:
                 err = _compile(rti, candidate)

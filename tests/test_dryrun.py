@@ -8,6 +8,7 @@ loaded 2-core machine.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -156,6 +157,10 @@ def test_lockstep_dry_run_flies_the_same_mission_in_one_process(flight_models, m
         codes = [e["code"] for e in reader.events()]
     assert s.complete and set(TOPICS) <= set(s.topics), set(TOPICS) - set(s.topics)
     assert codes.index("takeoff_done") < codes.index("goal_reached") < codes.index("landed")
+    # The model flown is printed and logged by folder and manifest sha256 (model_location.py).
+    sha = hashlib.sha256((flight_models["goal"] / "manifest.json").read_bytes()).hexdigest()
+    assert f"(manifest sha256 {sha})" in r.stdout
+    assert any(m.get("model_manifest_sha256") == sha for m in s.metadata.values()), s.metadata
 
 
 @pytest.mark.integration

@@ -25,7 +25,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="an integer seed for a generated forest or a world JSON file (default 0)")
     p.add_argument("--goal", nargs=3, type=finite_float, default=None, metavar=("E", "N", "U"),
                    help="goal ENU metres (default: the world's goal)")
-    p.add_argument("--model", default="models/default", metavar="DIR", help="model folder (default models/default)")
+    p.add_argument("--model", default=None, metavar="DIR",
+                   help="model folder, relative to the working directory, as for `mavrl fly` (default: [policy] "
+                        "model_dir, relative to the package root: models/default)")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default logs/dry-run-DATE-TIME)")
     p.add_argument("--config", default=None, metavar="FILE",
                    help="calibration file of the simulated drone (default calibration/sim.toml)")
@@ -45,6 +47,7 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.config import load_drone_config, load_sim_config
     from mavrl_deploy.dryrun import DryRunError, dry_run, dry_run_lockstep
     from mavrl_deploy.manifest import ManifestError
+    from mavrl_deploy.model_location import model_dir_for
     from sim_bridge.server import load_world_arg
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -56,11 +59,11 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = Path(args.out) if args.out else Path(cfg.logging.directory) / f"dry-run-{stamp}"
-    print(f"mavrl dry-run: world {args.world} ({world.n_obstacles} obstacles), model {args.model}, output {out}",
-          flush=True)
+    model = model_dir_for(args.model, cfg.policy.model_dir)
+    print(f"mavrl dry-run: world {args.world} ({world.n_obstacles} obstacles), output {out}", flush=True)
     try:
         fly = dry_run_lockstep if args.lockstep else dry_run
-        res = fly(cfg, world, out, goal_enu_m=args.goal, model_dir=args.model, max_flight_s=args.max_flight_s,
+        res = fly(cfg, world, out, goal_enu_m=args.goal, model_dir=model, max_flight_s=args.max_flight_s,
                   print_fn=lambda line: print(line, flush=True))
     except (DryRunError, ManifestError) as exc:
         print(f"mavrl dry-run: {exc}", file=sys.stderr)

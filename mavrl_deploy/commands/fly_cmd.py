@@ -30,7 +30,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mavlink", default=None, metavar="URL", help="override [mavlink] url, e.g. udpin:127.0.0.1:14540")
     p.add_argument("--camera", default="unix:/tmp/mavrl-sim-camera.sock", metavar="ADDRESS",
                    help="sim camera address when [camera] model = \"sim\" (default unix:/tmp/mavrl-sim-camera.sock)")
-    p.add_argument("--model", default=None, metavar="DIR", help="model folder (default [policy] model_dir)")
+    p.add_argument("--model", default=None, metavar="DIR",
+                   help="model folder, relative to the working directory (default: [policy] model_dir, relative to "
+                        "the package root)")
     p.set_defaults(func=_run)
 
 
@@ -66,6 +68,7 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.mavlink.errors import MavlinkError
     from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.model_fit import check_model_fits_config
+    from mavrl_deploy.model_location import describe_model, model_dir_for, model_metadata
     from mavrl_deploy.mpc import AccelMpc
     from mavrl_deploy.policy import OnnxPolicy
     from mavrl_deploy.safety import Phase
@@ -80,11 +83,12 @@ def _run(args: argparse.Namespace) -> int:
     notifier = SystemdNotifier()
     notifier.status("loading the model and the MPC")
     try:
-        policy = OnnxPolicy.load(args.model or cfg.policy.model_dir, cfg.policy)
+        policy = OnnxPolicy.load(model_dir_for(args.model, cfg.policy.model_dir), cfg.policy)
         check_model_fits_config(policy.manifest, cfg, str(policy.model_dir))
     except (ManifestError, OSError) as exc:   # a model that does not fit the config is a ManifestError too
         print(f"mavrl fly: cannot load the model: {exc}", file=sys.stderr)
         return 1
+    print(f"mavrl fly: {describe_model(policy.model_dir)}", flush=True)
     mpc = AccelMpc(cfg.airframe, cfg.mpc)
     clock = MonotonicClock()
     try:
@@ -102,7 +106,8 @@ def _run(args: argparse.Namespace) -> int:
     try:
         writer = FlightLogWriter(log_path, clock, cfg.logging,
                                  metadata={"kind": "flight", "config": str(Path(args.config).resolve()), "name": cfg.name,
-                                           "goal_enu_m": " ".join(str(g) for g in args.goal), "model": str(policy.model_dir)})
+                                           "goal_enu_m": " ".join(str(g) for g in args.goal),
+                                           **model_metadata(policy.model_dir)})
     except FlightLogError as exc:
         depth.close()
         link.close()

@@ -549,8 +549,9 @@ def export_model(checkpoint_dir: str | Path, out_dir: str | Path, *, name: str |
     # One torch thread throughout (tracing and the parity reference): on a loaded machine more only contend.
     torch.set_num_threads(1)
     try:
-        return _export(Path(checkpoint_dir), Path(out_dir), name, parent_model_dir, fused, sequences, n_sequences, steps,
-                       seed, tolerance, overwrite, log)
+        # Absolute: the parity check loads the result with OnnxPolicy, whose relative paths are the package's.
+        return _export(Path(checkpoint_dir), Path(out_dir).absolute(), name, parent_model_dir, fused, sequences,
+                       n_sequences, steps, seed, tolerance, overwrite, log)
     finally:
         torch.set_num_threads(threads)
 

@@ -346,11 +346,17 @@ def torch_weights_dir(model_dir: str | Path, torch_dir: str | Path | None = None
     return d
 
 
-def check_out_dir(out_dir: Path, model_dir: Path, overwrite: bool) -> None:
+def check_out_dir(out_dir: Path, model_dir: Path, overwrite: bool,
+                  inputs: list[tuple[str, Path | None]] | None = None) -> None:
+    """learning/output_folder.py's rules, as a FinetuneError: `inputs` names every other path the run reads."""
+    from mavrl_deploy.learning.output_folder import OutputFolderError, check_output_folder
+
     if out_dir.resolve() == model_dir.resolve():
         raise FinetuneError(f"{out_dir}: is the parent model itself; write the fine-tuned model to a new folder (--out)")
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not overwrite:
-        raise FinetuneError(f"{out_dir}: exists and is not empty; choose another --out or pass --overwrite")
+    try:
+        check_output_folder(out_dir, [("--model", model_dir), *(inputs or [])], overwrite)
+    except OutputFolderError as exc:
+        raise FinetuneError(str(exc)) from None
 
 
 # ------------------------------------------------------------------------------------------ data packing
@@ -835,13 +841,16 @@ def run_finetune(logs: list[str | Path], model_dir: str | Path, out_dir: str | P
     from mavrl_deploy.manifest import ManifestError, sha256_file, verify_model_dir
 
     t_start = time.monotonic()
-    model_dir, out_dir = Path(model_dir), Path(out_dir)
-    run_dir = Path(run_dir) if run_dir is not None else Path("runs") / f"finetune-{out_dir.name}"
+    # Relative paths are the working directory's (model_location.py); absolute from here on, so the export's
+    # checks and the final rename see the same folders however deep they run.
+    model_dir, out_dir = Path(model_dir).absolute(), Path(out_dir).absolute()
+    run_dir = Path(run_dir).absolute() if run_dir is not None else Path("runs").absolute() / f"finetune-{out_dir.name}"
     try:
         parent = verify_model_dir(model_dir)
     except ManifestError as exc:
         raise FinetuneError(f"--model {model_dir}: {exc}") from exc
-    check_out_dir(out_dir, model_dir, overwrite)
+    inputs = [("--run-dir", run_dir), ("--torch", Path(torch_dir) if torch_dir else None), *(("--logs", Path(p)) for p in logs)]
+    check_out_dir(out_dir, model_dir, overwrite, inputs)
     tdir = torch_weights_dir(model_dir, torch_dir)
     try:
         vae, memory, actor, parent_cfg = load_checkpoint(tdir)
@@ -958,6 +967,7 @@ def run_finetune(logs: list[str | Path], model_dir: str | Path, out_dir: str | P
                    + "\nReconstructions: `finetune_reconstruction.png`.\n")
         _finish_model_folder(stage_model, record, section, figure)
         verify_model_dir(stage_model)
+        check_out_dir(out_dir, model_dir, overwrite, inputs)   # again: the folder may have changed while training
         if out_dir.exists():
             old = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f".{out_dir.name}.old-"))
             os.rmdir(old)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import os
 import stat
 import types
 from pathlib import Path
@@ -69,12 +70,34 @@ def load_signing_key(path: str | Path) -> bytes:
         raw = path.read_bytes()
     except OSError as exc:
         raise SigningKeyError(f"{path}: cannot read the MAVLink signing key: {exc.strerror}") from exc
+    if hasattr(os, "getuid") and st.st_uid not in (0, os.getuid()):
+        raise SigningKeyError(f"{path}: the MAVLink signing key is owned by uid {st.st_uid}, not by this user "
+                              f"(uid {os.getuid()}) or root; another user could replace it")
+    key = None
     if len(raw) == 32:
-        return raw
-    text = raw.strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text.decode("ascii"))
-        except (UnicodeDecodeError, ValueError):
-            pass
-    raise SigningKeyError(f"{path}: the MAVLink signing key is {len(raw)} bytes; expected 32 raw bytes or 64 hex digits")
+        key = raw
+    else:
+        text = raw.strip()
+        if len(text) == 64:
+            try:
+                key = bytes.fromhex(text.decode("ascii"))
+            except (UnicodeDecodeError, ValueError):
+                pass
+    if key is None:
+        raise SigningKeyError(f"{path}: the MAVLink signing key is {len(raw)} bytes; expected 32 raw bytes or 64 hex digits")
+    check_key_strength(key, path)
+    return key
+
+
+# A random 32-byte key holds about 25 distinct byte values; one with this few is a placeholder (all zero, a
+# repeated pattern) that anyone can guess.
+MIN_DISTINCT_KEY_BYTES = 8
+
+
+def check_key_strength(key: bytes, where: str | Path = "signing key") -> None:
+    """Refuse a guessable key: all one byte, or a short repeated pattern (SigningKeyError, key not shown)."""
+    distinct = len(set(key))
+    if distinct < MIN_DISTINCT_KEY_BYTES:
+        what = "all zero" if not any(key) else f"only {distinct} distinct byte value(s)"
+        raise SigningKeyError(f"{where}: the MAVLink signing key is {what}: a placeholder anyone can guess; make a "
+                              "random one: head -c 32 /dev/urandom > KEY && chmod 600 KEY")
