@@ -196,6 +196,15 @@ class SafetyConfig:
     brake_recover_s: float = spec(1.0, 0.1, 30.0, "a cleared fault must stay cleared this long to resume avoiding")
     brake_timeout_s: float = spec(10.0, 1.0, 300.0, "land if a braking fault lasts longer than this")
     hover_s: float = spec(2.0, 0.0, 60.0, "hover at the goal this long before landing")
+    # The proximity guard (proximity_guard.py), below the network: like PX4's collision prevention (CP_DIST).
+    proximity_guard: bool = spec(True, doc="cap the speed toward anything in the braking envelope of the raw depth, "
+                                 "brake when that cannot stop in time")
+    proximity_margin_m: float = spec(0.5, 0.0, 10.0, "kept free beyond airframe.radius_m (PX4 CP_DIST)")
+    proximity_latency_s: float = spec(0.25, 0.0, 2.0, "depth exposure to the vehicle's reaction (PX4 CP_DELAY)")
+    proximity_decel_m_s2: float = spec(3.0, 0.5, 20.0, "braking deceleration the guard counts on")
+    proximity_unknown_fraction: float = spec(0.6, 0.05, 1.0, "share of the ground expected in range ahead that "
+                                             "is missing from which on the flight direction is unknown, not free")
+    proximity_memory_s: float = spec(1.0, 0.0, 10.0, "points seen ahead count this long while it reads no data")
 
 
 @dataclass(frozen=True)

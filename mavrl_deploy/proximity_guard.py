@@ -1,0 +1,241 @@
+"""The proximity guard: an independent check below the network, from the raw depth frame (like PX4's collision
+prevention, CP_DIST): nothing may lie inside the braking envelope along the commanded velocity.
+
+The network is otherwise the only thing between depth and a collision, and it sees a 256x256 crop in which a
+pole a few centimetres across is a pixel or two, and where "no data" reads as far. The guard works on the raw
+frame's points instead (every `stride`-th pixel, back-projected with the intrinsics and the camera's pose at
+exposure), in world ENU:
+
+- the corridor: the horizontal ray from the vehicle along the commanded velocity, `radius_m + margin_m` wide on
+  each side and as high above and below; the nearest valid point in it ahead is the obstacle distance;
+- the unknown: a no-data pixel whose ray would meet flat ground (z = 0) within the camera's range should have
+  seen that ground. When most of the expected ground in the corridor from some distance on is missing, something
+  without a stereo return (a textureless wall) stands there: the obstacle distance is the first such distance.
+  Rays that meet no ground within range (level or up, beyond the range) stay free, as before: no data there is
+  the truth, open space. And when the flight direction's window is mostly no data now but held valid points a
+  moment ago (within memory_s), those points still count: they were not beyond range then.
+- the envelope: at speed v the vehicle stops within v * latency_s + v^2 / (2 decel_m_s2); it may approach a free
+  distance f (obstacle distance minus radius and margin) no faster than
+  v_max(f) = decel * (-latency + sqrt(latency^2 + 2 f / decel)).
+`ProximityGuard.check` returns the speed cap along the flight direction and, when the cap cannot be met by
+braking along it (already inside the margin, or faster than the cap by more than BRAKE_EXCESS_M_S), a reason to
+brake: the flight loop caps the policy's action with the first and hands the second to the supervisor.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mavrl_deploy.frames import quat_to_matrix
+
+# About this many pixels of a frame are looked at (the stride follows from the frame's size).
+SAMPLE_PIXELS = 3000
+# Below this commanded speed there is no flight direction to guard.
+MIN_SPEED_M_S = 0.3
+# The unknown-region rule needs at least this many expected-ground samples in the corridor beyond its distance.
+MIN_GROUND_SAMPLES = 6
+# Faster than the cap by more than this (m/s): braking along the direction is not enough, the supervisor brakes.
+BRAKE_EXCESS_M_S = 0.5
+# The flight-direction window for the "mostly no data now" test: rays within this angle of the direction.
+WINDOW_HALF_ANGLE_DEG = 12.0
+
+
+@dataclass(frozen=True)
+class GuardParams:
+    """What the guard needs from the config (safety.proximity_*, airframe.radius_m, the camera's range)."""
+
+    radius_m: float             # the airframe's collision radius
+    margin_m: float             # kept free beyond it (PX4 CP_DIST)
+    latency_s: float            # depth exposure to the vehicle's reaction
+    decel_m_s2: float           # braking deceleration the vehicle can hold
+    depth_min_m: float
+    depth_max_m: float
+    unknown_fraction: float     # share of the corridor's expected ground missing that makes it unknown
+    memory_s: float             # how long points seen in the flight direction count while it reads no data
+
+    @staticmethod
+    def from_config(cfg) -> GuardParams:
+        s = cfg.safety
+        return GuardParams(cfg.airframe.radius_m, s.proximity_margin_m, s.proximity_latency_s, s.proximity_decel_m_s2,
+                           cfg.camera.depth_min_m, cfg.camera.depth_max_m, s.proximity_unknown_fraction,
+                           s.proximity_memory_s)
+
+
+def stopping_distance_m(speed_m_s: float, latency_s: float, decel_m_s2: float) -> float:
+    """Distance flown before standing still: the latency at speed, then a constant deceleration."""
+    v = max(float(speed_m_s), 0.0)
+    return v * latency_s + v * v / (2.0 * decel_m_s2)
+
+
+def allowed_speed_m_s(free_m: float, latency_s: float, decel_m_s2: float) -> float:
+    """The fastest approach that still stops within free_m (the inverse of stopping_distance_m); 0 at or inside it."""
+    if not free_m > 0.0:
+        return 0.0
+    if math.isinf(free_m):
+        return math.inf
+    a, t = decel_m_s2, latency_s
+    return a * (-t + math.sqrt(t * t + 2.0 * free_m / a))
+
+
+@dataclass(frozen=True)
+class FramePoints:
+    """One frame's samples in world ENU: valid points, the ground points of rays that should have seen the ground
+    (missing or not), the no-data share of the window around a direction, and the exposure time."""
+
+    t_s: float
+    cam_pos_enu_m: np.ndarray
+    points_enu_m: np.ndarray          # (N, 3) valid returns in range
+    ground_enu_m: np.ndarray          # (M, 3) where rays with an in-range ground hit meet z = 0
+    ground_missing: np.ndarray        # (M,) bool: that ray returned no data
+    rays_enu: np.ndarray              # (K, 3) unit rays of all samples
+    ray_missing: np.ndarray           # (K,) bool: no data
+
+
+def frame_points(depth_mm: np.ndarray, intrinsics, cam_pos_enu_m, q_enu_cam, t_s: float, depth_min_m: float,
+                 depth_max_m: float, sample_pixels: int = SAMPLE_PIXELS, ground_z_m: float = 0.0) -> FramePoints:
+    """Back-project a sampled z16 frame (depth along the optical axis, 0 = no data) into world ENU; the ground is
+    the plane z = ground_z_m (the take-off point's altitude)."""
+    d = np.asarray(depth_mm)
+    h, w = d.shape
+    stride = max(1, int(math.sqrt(h * w / max(sample_pixels, 1))))
+    vs, us = np.mgrid[stride // 2:h:stride, stride // 2:w:stride]
+    z_m = d[vs, us].astype(np.float64).ravel() * 1e-3
+    k = intrinsics
+    rays_cam = np.stack([(us.ravel() - k.cx_px) / k.fx_px, (vs.ravel() - k.cy_px) / k.fy_px, np.ones(z_m.size)], 1)
+    r_enu_cam = quat_to_matrix(np.asarray(q_enu_cam, dtype=float))
+    cam = np.asarray(cam_pos_enu_m, dtype=float)
+    dirs = rays_cam @ r_enu_cam.T                               # not unit: z_m scales them to the point
+    valid = (z_m >= depth_min_m) & (z_m <= depth_max_m)
+    missing = z_m == 0.0
+    points = cam + dirs[valid] * z_m[valid, None]
+    down = dirs[:, 2] < -1e-9
+    t_ground = np.full(z_m.size, np.inf)
+    height_m = cam[2] - ground_z_m
+    if height_m > 0.0:
+        t_ground[down] = -height_m / dirs[down, 2]            # optical-axis depth at which the ray meets the ground
+    range_m = t_ground * np.linalg.norm(dirs, axis=1)
+    expect = (range_m >= depth_min_m) & (range_m <= depth_max_m)
+    ground = cam + dirs[expect] * t_ground[expect, None]     # (their z is ground_z_m; only x, y are used)
+    unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    return FramePoints(float(t_s), cam, points, ground, missing[expect], unit, missing)
+
+
+@dataclass(frozen=True)
+class ProximityVerdict:
+    """limit_m_s: the fastest allowed along direction_enu (inf: no limit); brake: why the supervisor must brake
+    (None: capping is enough); distance_m: to the nearest obstacle in the corridor (inf: none); kind: 'depth',
+    'unknown' (missing ground), 'memory' (seen a moment ago) or ''."""
+
+    limit_m_s: float
+    direction_enu: np.ndarray | None
+    distance_m: float
+    kind: str
+    speed_m_s: float
+    brake: str | None = None
+
+    @property
+    def capped(self) -> bool:
+        return self.speed_m_s > self.limit_m_s
+
+
+FREE = ProximityVerdict(math.inf, None, math.inf, "", 0.0)
+
+
+def corridor_distance_m(points_enu_m: np.ndarray, pos_enu_m: np.ndarray, dir_xy: np.ndarray, half_width_m: float,
+                        half_height_m: float) -> float:
+    """Along-track distance (horizontal) to the nearest point inside the corridor ahead; inf if none."""
+    if len(points_enu_m) == 0:
+        return math.inf
+    rel = points_enu_m - pos_enu_m
+    along = rel[:, 0] * dir_xy[0] + rel[:, 1] * dir_xy[1]
+    lateral = np.abs(rel[:, 1] * dir_xy[0] - rel[:, 0] * dir_xy[1])
+    inside = (along > 0.0) & (lateral <= half_width_m) & (np.abs(rel[:, 2]) <= half_height_m)
+    return float(along[inside].min()) if np.any(inside) else math.inf
+
+
+def missing_ground_distance_m(ground_enu_m: np.ndarray, missing: np.ndarray, pos_enu_m: np.ndarray, dir_xy: np.ndarray,
+                              half_width_m: float, unknown_fraction: float) -> float:
+    """The nearest along-track distance from which at least unknown_fraction of the corridor's expected ground is
+    missing (MIN_GROUND_SAMPLES at least): an obstacle without a return stands there. inf if none."""
+    if len(ground_enu_m) == 0:
+        return math.inf
+    rel = ground_enu_m[:, :2] - pos_enu_m[:2]
+    along = rel[:, 0] * dir_xy[0] + rel[:, 1] * dir_xy[1]
+    lateral = np.abs(rel[:, 1] * dir_xy[0] - rel[:, 0] * dir_xy[1])
+    inside = (along > 0.0) & (lateral <= half_width_m)
+    if np.count_nonzero(inside) < MIN_GROUND_SAMPLES:
+        return math.inf
+    order = np.argsort(along[inside])
+    a, m = along[inside][order], missing[inside][order].astype(np.float64)
+    n_after = np.arange(len(a), 0, -1)                        # samples from i to the end
+    frac_after = np.cumsum(m[::-1])[::-1] / n_after
+    ok = (frac_after >= unknown_fraction) & (n_after >= MIN_GROUND_SAMPLES) & (m > 0.0)
+    return float(a[np.argmax(ok)]) if np.any(ok) else math.inf
+
+
+def window_missing_fraction(fp: FramePoints, dir_xy: np.ndarray) -> float:
+    """The no-data share of the frame's rays within WINDOW_HALF_ANGLE_DEG of the horizontal flight direction."""
+    cos_lim = math.cos(math.radians(WINDOW_HALF_ANGLE_DEG))
+    inside = fp.rays_enu[:, 0] * dir_xy[0] + fp.rays_enu[:, 1] * dir_xy[1] >= cos_lim
+    n = int(np.count_nonzero(inside))
+    return float(np.count_nonzero(fp.ray_missing[inside])) / n if n else 0.0
+
+
+class ProximityGuard:
+    """The guard's state over a flight: the newest frames' points; `check` once per tick (module docstring)."""
+
+    def __init__(self, params: GuardParams) -> None:
+        self.p = params
+        self._frames: list[FramePoints] = []
+
+    def reset(self) -> None:
+        self._frames.clear()
+
+    def on_frame(self, depth_mm, intrinsics, cam_pos_enu_m, q_enu_cam, t_s: float, ground_z_m: float = 0.0) -> None:
+        """A new frame with the camera's pose at its exposure (world ENU, q_enu_cam: optical frame -> ENU)."""
+        fp = frame_points(depth_mm, intrinsics, cam_pos_enu_m, q_enu_cam, t_s, self.p.depth_min_m, self.p.depth_max_m,
+                          ground_z_m=ground_z_m)
+        self._frames = [f for f in self._frames if t_s - f.t_s <= self.p.memory_s and f.t_s < t_s] + [fp]
+
+    def check(self, pos_enu_m, vel_cmd_enu_m_s) -> ProximityVerdict:
+        """The speed cap along the commanded velocity's horizontal direction, from the newest frame (and, where
+        it reads mostly no data ahead, the points of the last memory_s)."""
+        p = self.p
+        v = np.asarray(vel_cmd_enu_m_s, dtype=float)
+        pos = np.asarray(pos_enu_m, dtype=float)
+        speed = float(math.hypot(v[0], v[1]))
+        if not self._frames or not speed >= MIN_SPEED_M_S or not np.all(np.isfinite(pos)):
+            return FREE
+        u = v[:2] / speed
+        half = p.radius_m + p.margin_m
+        newest = self._frames[-1]
+        dist, kind = corridor_distance_m(newest.points_enu_m, pos, u, half, half), "depth"
+        d_unknown = missing_ground_distance_m(newest.ground_enu_m, newest.ground_missing, pos, u, half,
+                                              p.unknown_fraction)
+        if d_unknown < dist:
+            dist, kind = d_unknown, "unknown"
+        if len(self._frames) > 1 and window_missing_fraction(newest, u) >= p.unknown_fraction:
+            for f in self._frames[:-1]:
+                d = corridor_distance_m(f.points_enu_m, pos, u, half, half)
+                if d < dist:
+                    dist, kind = d, "memory"
+        if math.isinf(dist):
+            return ProximityVerdict(math.inf, u, math.inf, "", speed)
+        free = dist - half
+        limit = allowed_speed_m_s(free, p.latency_s, p.decel_m_s2)
+        brake = None
+        if free <= 0.0 or speed > limit + BRAKE_EXCESS_M_S:
+            what = {"depth": "an obstacle", "unknown": "a no-data region where the ground should show (unknown, "
+                    "not free)", "memory": "an obstacle seen a moment ago, now without data"}[kind]
+            brake = (f"{what} {dist:.2f} m ahead along the flight direction: {speed:.2f} m/s needs "
+                     f"{stopping_distance_m(speed, p.latency_s, p.decel_m_s2):.2f} m to stop, "
+                     f"{max(free, 0.0):.2f} m free (radius {p.radius_m:g} + margin {p.margin_m:g} m)")
+        return ProximityVerdict(limit, u, dist, kind, speed, brake)
+
+
+__all__ = ["FREE", "FramePoints", "GuardParams", "ProximityGuard", "ProximityVerdict", "allowed_speed_m_s",
+           "corridor_distance_m", "frame_points", "missing_ground_distance_m", "stopping_distance_m",
+           "window_missing_fraction"]

@@ -1,0 +1,120 @@
+"""mavrl_deploy/proximity_guard.py as pure math: the envelope against hand-computed values, and the corridor, the
+missing-ground (unknown) rule and the memory on frames rendered by the sim camera (no noise) of a pole, a wall,
+a textureless wall (its pixels no data) and open ground."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from mavrl_deploy.depth import camera_pose
+from mavrl_deploy.frames import quat_from_yaw_enu
+from mavrl_deploy.proximity_guard import (
+    FREE,
+    GuardParams,
+    ProximityGuard,
+    allowed_speed_m_s,
+    corridor_distance_m,
+    frame_points,
+    stopping_distance_m,
+)
+from mavrl_deploy.records import CameraIntrinsics
+from sim_bridge.camera import DepthCamera
+from sim_bridge.world.model import World
+
+K = CameraIntrinsics(212, 120, 106.0, 106.0, 106.0, 60.0)
+P = GuardParams(radius_m=0.2, margin_m=0.5, latency_s=0.2, decel_m_s2=3.0, depth_min_m=0.2, depth_max_m=10.0,
+                unknown_fraction=0.6, memory_s=1.0)
+POS = np.array([0.0, 0.0, 2.5])
+
+
+def world(cylinders=(), boxes=()) -> World:
+    return World(np.array(cylinders, float).reshape(-1, 4), np.array(boxes, float).reshape(-1, 7), np.zeros((0, 6)),
+                 (-50.0, 50.0, -50.0, 50.0), 20.0, np.zeros(3), np.array([30.0, 0.0, 2.5]))
+
+
+def render(w: World, pos=POS, yaw=0.0):
+    cam_pos, q_cam = camera_pose(pos, quat_from_yaw_enu(yaw), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    return DepthCamera(w, K, noise="off").render(cam_pos, q_cam), cam_pos, q_cam
+
+
+def textureless(w_with: World, w_without: World, pos=POS):
+    """What a stereo camera gives of a wall without texture: its pixels no data, the rest as rendered."""
+    d_with, cam_pos, q = render(w_with, pos)
+    d_without, _, _ = render(w_without, pos)
+    d = d_with.copy()
+    d[(d_with > 0) & ((d_without == 0) | (d_with < d_without))] = 0
+    d[(d_with == 0) & (d_without > 0)] = 0
+    return d, cam_pos, q
+
+
+def test_envelope_inverts_the_stopping_distance():
+    assert stopping_distance_m(2.0, 0.2, 3.0) == pytest.approx(2.0 * 0.2 + 4.0 / 6.0)
+    for free in (0.1, 1.0, 3.7, 12.0):
+        v = allowed_speed_m_s(free, 0.2, 3.0)
+        assert stopping_distance_m(v, 0.2, 3.0) == pytest.approx(free)
+    assert allowed_speed_m_s(0.0, 0.2, 3.0) == 0.0 and allowed_speed_m_s(-1.0, 0.2, 3.0) == 0.0
+    assert allowed_speed_m_s(math.inf, 0.2, 3.0) == math.inf
+    assert allowed_speed_m_s(1.5, 0.0, 3.0) == pytest.approx(3.0)       # v^2 = 2 a f
+
+
+def test_corridor_takes_the_nearest_point_ahead_within_its_width_and_height():
+    pts = np.array([[3.0, 0.5, 2.5], [2.0, 0.8, 2.5], [1.0, 0.0, 4.0], [-1.0, 0.0, 2.5], [4.0, -0.1, 2.0]])
+    assert corridor_distance_m(pts, POS, np.array([1.0, 0.0]), 0.7, 0.7) == pytest.approx(3.0)
+    assert corridor_distance_m(pts, POS, np.array([0.0, 1.0]), 0.7, 0.7) == math.inf
+    assert corridor_distance_m(pts[:0], POS, np.array([1.0, 0.0]), 0.7, 0.7) == math.inf
+
+
+def test_a_thin_pole_ahead_caps_the_speed_and_brakes_when_too_fast():
+    g = ProximityGuard(P)
+    d, cam, q = render(world(cylinders=[(4.0, 0.1, 0.03, 6.0)]))    # 6 cm across, 4 m ahead
+    g.on_frame(d, K, cam, q, 0.0)
+    slow = g.check(POS, [1.0, 0.0, 0.0])
+    assert slow.kind == "depth" and slow.distance_m == pytest.approx(3.97, abs=0.05)
+    assert slow.limit_m_s == pytest.approx(allowed_speed_m_s(slow.distance_m - 0.7, 0.2, 3.0))
+    assert not slow.capped and slow.brake is None
+    fast = g.check(POS, [5.0, 0.0, 0.0])
+    assert fast.capped and fast.brake is not None and "an obstacle 3.9" in fast.brake
+    assert g.check(POS, [0.0, 2.0, 0.0]).distance_m == math.inf          # not in that direction
+    assert g.check(POS, [0.1, 0.0, 0.0]) is FREE                          # no flight direction
+
+
+def test_open_ground_is_free_and_a_textured_wall_is_at_its_distance():
+    g = ProximityGuard(P)
+    d, cam, q = render(world())
+    g.on_frame(d, K, cam, q, 0.0)
+    v = g.check(POS, [3.0, 0.0, 0.0])
+    assert v.distance_m == math.inf and not v.capped
+    wall = world(boxes=[(5.0, 0.0, 2.5, 0.1, 10.0, 2.5, 0.0)])       # face at x = 4.9
+    d, cam, q = render(wall)
+    g.on_frame(d, K, cam, q, 0.1)
+    v = g.check(POS, [5.0, 0.0, 0.0])                                  # 4.46 m/s may approach 4.2 m free
+    assert v.kind == "depth" and v.distance_m == pytest.approx(4.9, abs=0.05) and v.capped
+
+
+def test_a_textureless_wall_is_unknown_not_free_from_the_ground_it_hides():
+    wall = world(boxes=[(5.0, 0.0, 2.5, 0.1, 10.0, 2.5, 0.0)])
+    d, cam, q = textureless(wall, world())
+    fp = frame_points(d, K, cam, q, 0.0, 0.2, 10.0)
+    assert len(fp.points_enu_m) > 0 and fp.ground_missing.mean() > 0.3     # the near ground shows, the rest is gone
+    g = ProximityGuard(P)
+    g.on_frame(d, K, cam, q, 0.0)
+    v = g.check(POS, [5.5, 0.0, 0.0])
+    assert v.kind == "unknown" and 4.9 - 0.6 <= v.distance_m <= 4.9 + 0.3 and v.capped and v.brake is not None
+    assert "no-data region" in v.brake
+
+
+def test_a_region_seen_a_moment_ago_that_now_reads_no_data_keeps_its_points():
+    high = np.array([0.0, 0.0, 11.0])              # the ground is beyond the 10 m range: no ground cue at all
+    wall = world(boxes=[(5.0, 0.0, 6.0, 0.1, 10.0, 6.0, 0.0)])
+    g = ProximityGuard(P)
+    d, cam, q = render(wall, high)
+    g.on_frame(d, K, cam, q, 0.0)
+    blank = np.zeros_like(d)                       # the camera now returns nothing at all
+    g.on_frame(blank, K, cam, q, 0.5)
+    v = g.check(high, [3.0, 0.0, 0.0])
+    assert v.kind == "memory" and v.distance_m == pytest.approx(4.9, abs=0.05)
+    g.on_frame(blank, K, cam, q, 1.6)              # past memory_s: forgotten
+    assert g.check(high, [3.0, 0.0, 0.0]).distance_m == math.inf
