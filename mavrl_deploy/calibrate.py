@@ -298,12 +298,47 @@ def plot_hover_fit(s: HoverSamples, fit: HoverFit, path: str | Path) -> Path:
     return out
 
 
+# A fitted vertical drag below this (1/s) is not noise around zero but a fit that explains the data wrongly.
+MIN_FIT_DRAG_PER_S = -0.05
+
+
+def fit_problems(fit: HoverFit) -> list[str]:
+    """Why a fit cannot describe a drone that flies (empty if it can): hover outside (0, 1), thrust-to-weight
+    below 1, drag pushing along the velocity, or [airframe] values the schema itself rejects."""
+    from mavrl_deploy.config import AirframeConfig, from_dict
+
+    problems = []
+    if not 0.0 < fit.hover_thrust < 1.0:
+        problems.append(f"hover_thrust = {fit.hover_thrust:.4f} is outside (0, 1): no command in the log's range "
+                        "hovers (is /setpoint thrust what the autopilot applied, normalised 0..1?)")
+    if fit.model == "quadratic" and not fit.thrust_to_weight >= 1.0:
+        problems.append(f"thrust_to_weight = {fit.thrust_to_weight:.3f} is below 1: this drone could not hover at "
+                        "full thrust, yet it flew")
+    if not fit.drag_z_per_s >= MIN_FIT_DRAG_PER_S:
+        problems.append(f"drag_z_per_s = {fit.drag_z_per_s:.3f} is negative: drag would push the drone along its "
+                        "velocity (the log's velocity and thrust disagree)")
+    if not problems:
+        try:
+            from_dict(AirframeConfig, airframe_values(fit), where="the fitted [airframe]")
+        except ConfigError as exc:
+            problems.append(str(exc))
+    return problems
+
+
+# A fitted curve factor k this close outside [0, 1] is the fit's noise around a linear (0) or pure-square (1) curve.
+THRUST_CURVE_TOLERANCE = 0.05
+
+
 def airframe_values(fit: HoverFit) -> dict:
-    """The [airframe] keys the fit determines (thrust_to_weight only from a quadratic fit)."""
+    """The [airframe] keys the fit determines (thrust_to_weight only from a quadratic fit); k within
+    THRUST_CURVE_TOLERANCE of [0, 1] is reported at the bound, further out it is left for fit_problems to refuse."""
     vals = {"hover_thrust": round(fit.hover_thrust, 4)}
     if fit.model == "quadratic":
+        k = fit.thrust_curve_quadratic
+        if -THRUST_CURVE_TOLERANCE <= k < 0.0 or 1.0 < k <= 1.0 + THRUST_CURVE_TOLERANCE:
+            k = min(max(k, 0.0), 1.0)
         vals["thrust_to_weight"] = round(fit.thrust_to_weight, 3)
-        vals["thrust_curve_quadratic"] = round(fit.thrust_curve_quadratic, 4)
+        vals["thrust_curve_quadratic"] = round(k, 4)
     return vals
 
 

@@ -294,16 +294,17 @@ def preflight_checks(inp: SupervisorInputs, safety: SafetyConfig, flight: Flight
         else inp.depth_problem)
     add("policy", inp.policy_ok, "policy output finite" if inp.policy_ok else "policy output not finite")
     add("mpc", inp.mpc_ok, "MPC output finite" if inp.mpc_ok else "MPC output not finite")
-    add("mission_altitude", safety.geofence_min_alt_m <= flight.mission_altitude_m <= safety.geofence_max_alt_m,
-        f"mission altitude {flight.mission_altitude_m} m within the fence "
-        f"[{safety.geofence_min_alt_m}, {safety.geofence_max_alt_m}] m")
+    alt_ok = safety.geofence_min_alt_m <= flight.mission_altitude_m <= safety.geofence_max_alt_m
+    add("mission_altitude", alt_ok, f"mission altitude {flight.mission_altitude_m} m {'within' if alt_ok else 'OUTSIDE'} "
+        f"the fence [{safety.geofence_min_alt_m}, {safety.geofence_max_alt_m}] m")
     goal = np.asarray(goal_enu_m, dtype=float)
     if pos_ok and goal.shape == (3,) and np.all(np.isfinite(goal)):
         d = float(np.linalg.norm(goal[:2] - tm.pos_enu_m[:2]))
         up = float(goal[2] - tm.pos_enu_m[2])
-        add("goal_in_fence", d <= safety.geofence_radius_m and safety.geofence_min_alt_m <= up <= safety.geofence_max_alt_m,
-            f"goal {d:.1f} m away (fence {safety.geofence_radius_m} m), {up:.1f} m up "
-            f"(fence [{safety.geofence_min_alt_m}, {safety.geofence_max_alt_m}] m)")
+        in_fence = d <= safety.geofence_radius_m and safety.geofence_min_alt_m <= up <= safety.geofence_max_alt_m
+        add("goal_in_fence", in_fence, f"goal {d:.1f} m away (fence {safety.geofence_radius_m} m), {up:.1f} m up "
+            f"(fence [{safety.geofence_min_alt_m}, {safety.geofence_max_alt_m}] m): "
+            f"{'inside' if in_fence else 'OUTSIDE'} the fence")
     else:
         add("goal_in_fence", False, f"goal {goal.tolist()} is not a finite (E, N, U) point or no position yet")
     return tuple(checks)

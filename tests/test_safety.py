@@ -581,3 +581,18 @@ def test_edge(start, fault, end):
 def test_edge_table_covers_every_allowed_transition():
     covered = {(a, b) for a, _, b in EDGES} | {(Phase.BRAKE, Phase.TAKEOFF)}   # test_mpc_failure_during_takeoff_...
     assert covered == set(ALLOWED_TRANSITIONS)
+
+
+@pytest.mark.parametrize("altitude_m, word", [(40.0, "OUTSIDE"), (0.1, "OUTSIDE"), (2.5, "within")])
+def test_mission_altitude_detail_says_what_is_true(altitude_m, word):
+    checks = {c.name: c for c in preflight_checks(World().inputs(), SAFETY, replace(FLIGHT, mission_altitude_m=altitude_m),
+                                                  GOAL)}
+    c = checks["mission_altitude"]
+    assert c.ok == (word == "within")
+    assert f"mission altitude {altitude_m} m {word} the fence" in c.detail, c.detail
+
+
+@pytest.mark.parametrize("goal, word", [(np.array([150.0, 0.0, 2.5]), "OUTSIDE"), (np.array([10.0, 0.0, 2.5]), "inside")])
+def test_goal_fence_detail_says_what_is_true(goal, word):
+    c = _check(World(), goal)["goal_in_fence"]
+    assert c.ok == (word == "inside") and c.detail.endswith(f"{word} the fence"), c.detail

@@ -108,6 +108,7 @@ def _hover(args: argparse.Namespace) -> int:
         CalibrationError,
         airframe_values,
         fit_hover_thrust,
+        fit_problems,
         hover_samples_from_log,
         plot_hover_fit,
     )
@@ -116,6 +117,11 @@ def _hover(args: argparse.Namespace) -> int:
 
     cfg = load_drone_config(args.config) if args.config else None
     af = cfg.airframe if cfg is not None else AirframeConfig()
+    if args.plot:
+        problem = _plot_problem(args.plot, args.log)
+        if problem:
+            print(f"mavrl calibrate hover-thrust: --plot {args.plot}: {problem}", file=sys.stderr)
+            return 1
     try:
         samples = hover_samples_from_log(args.log, af.motor_time_constant_s)
         fit = fit_hover_thrust(samples)
@@ -123,6 +129,13 @@ def _hover(args: argparse.Namespace) -> int:
         print(f"mavrl calibrate hover-thrust: {exc}", file=sys.stderr)
         return 1
     print(fit.describe())
+    problems = fit_problems(fit)
+    if problems:
+        for problem in problems:
+            print(f"mavrl calibrate hover-thrust: {args.log}: impossible fit: {problem}", file=sys.stderr)
+        print(f"mavrl calibrate hover-thrust: {args.log}: not written as [airframe] values; fly a hover with climbs "
+              "and descents and check the log's thrust and velocity", file=sys.stderr)
+        return 1
     if fit.model == "linear":
         print("thrust curve: linear (the flown thrust range or the data do not support a curvature); "
               "thrust_to_weight not determined")
@@ -135,6 +148,26 @@ def _hover(args: argparse.Namespace) -> int:
     if args.plot:
         print(f"plot: {plot_hover_fit(samples, fit, args.plot)}")
     return 0
+
+
+_PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def _plot_problem(plot: str, log: str) -> str | None:
+    """Why the fit cannot be drawn to `plot` (None if it can): never over the log, an image type, an existing folder."""
+    import os
+
+    path = Path(plot)
+    try:
+        if path.exists() and os.path.samefile(path, log):
+            return "is the flight log being read"
+    except OSError:
+        pass
+    if path.suffix.lower() not in _PLOT_SUFFIXES:
+        return f"expected an image file name ending in {', '.join(_PLOT_SUFFIXES)}"
+    if not path.parent.is_dir():
+        return f"the folder {path.parent} does not exist"
+    return None
 
 
 def _check(args: argparse.Namespace) -> int:
