@@ -48,13 +48,15 @@ class SimServer:
     def __init__(self, config: DroneConfig, world, *, speed: float = 1.0,
                  listen: tuple[str, int] = DEFAULT_LISTEN, send_to: tuple[str, int] | None = DEFAULT_SEND_TO,
                  camera_address: str | None = DEFAULT_CAMERA_ADDRESS, clock: Clock | None = None,
-                 on_statustext=None, on_crash=None, signing_key: bytes | None = None) -> None:
+                 on_statustext=None, on_crash=None, signing_key: bytes | None = None,
+                 gcs_listen: tuple[str, int] | None = None, gcs_send_to: tuple[str, int] | None = None) -> None:
         if not (speed > 0.0 and math.isfinite(speed)):
             raise ValueError(f"SimServer: speed = {speed}; expected > 0")
         self.speed = float(speed)
         self.world = world
         self.autopilot = SimAutopilot(config, world, clock=clock or MonotonicClock(), listen=listen, send_to=send_to,
-                                      on_statustext=on_statustext, on_crash=on_crash, signing_key=signing_key)
+                                      on_statustext=on_statustext, on_crash=on_crash, signing_key=signing_key,
+                                      gcs_listen=gcs_listen, gcs_send_to=gcs_send_to)
         self.camera_fps_hz = float(config.camera.fps_hz)
         self.camera_size = (config.camera.width_px, config.camera.height_px)
         self.camera_address: str | None = None
@@ -98,6 +100,11 @@ class SimServer:
                  + (f", sending to {ap.send_to[0]}:{ap.send_to[1]}" if ap.send_to else "")
                  + (f"  (connect with --mavlink udpin:{ap.send_to[0]}:{ap.send_to[1]})" if ap.send_to else "")
                  + ("; MAVLink 2 signing on (unsigned or wrongly signed input is dropped)" if ap.signing else "")]
+        if ap.gcs_listen_addr is not None:
+            gcs = ap.gcs_send_to
+            lines.append(f"ground station: listening on udp {ap.gcs_listen_addr[0]}:{ap.gcs_listen_addr[1]}"
+                         + (f", sending to {gcs[0]}:{gcs[1]}  (QGroundControl and MAVSDK listen there: "
+                            f"udpin://0.0.0.0:{gcs[1]})" if gcs else ""))
         if self.camera_address is not None:
             w, h = self.camera_size
             lines.append(f"camera:  {self.camera_address}  ({w}x{h} z16 mm at {self.camera_fps_hz:g} Hz, "

@@ -12,7 +12,14 @@ modes, OFFBOARD, failsafes) and a D435i-like depth camera stream over the world 
 
 Ports (the same as PX4 SITL, so one `mavrl fly` command line flies either):
   MAVLink   listens on UDP 127.0.0.1:14580 and sends to 127.0.0.1:14540; the daemon connects with
-            udpin:127.0.0.1:14540. A ground station that sends a GCS heartbeat also gets STATUSTEXT.
+            udpin:127.0.0.1:14540.
+  ground    a second link as PX4 SITL's ground-station link: sends to 127.0.0.1:14550, where QGroundControl
+  station   and MAVSDK (udpin://0.0.0.0:14550) listen, and answers them from an ephemeral port (PX4 SITL's
+            is 18570: --gcs-listen 127.0.0.1:18570 for a tool that talks first). It takes what a
+            ground station sends: modes and arming (as the pilot's switch), the mission protocol (upload,
+            download, clear, current item), MAV_CMD_DO_REPOSITION, MANUAL_CONTROL sticks (position mode:
+            arm in Position and raise the throttle to take off). Messages for the companion's component
+            are forwarded between the links as PX4 does; STATUSTEXT reaches links that sent a GCS heartbeat.
   camera    a Unix socket, unix:/tmp/mavrl-sim-camera.sock (or tcp:HOST:PORT): 64-byte header + z16
             millimetres per frame, 30 Hz, stamped with the sim clock (format: sim_bridge/camera_stream.py).
 
@@ -43,6 +50,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--send-to", type=_hostport, default=("127.0.0.1", 14540), metavar="HOST:PORT",
                    help="where telemetry goes before anyone talks to us (default 127.0.0.1:14540, as PX4); "
                         "every address that sends to the autopilot gets telemetry too")
+    p.add_argument("--gcs-listen", type=_hostport, default=("127.0.0.1", 0), metavar="HOST:PORT",
+                   help="the ground-station link's UDP address (default 127.0.0.1:0, an ephemeral port; PX4 SITL: 18570)")
+    p.add_argument("--gcs-send-to", type=_hostport, default=("127.0.0.1", 14550), metavar="HOST:PORT",
+                   help="where the ground-station link sends (default 127.0.0.1:14550, QGroundControl's port)")
+    p.add_argument("--no-gcs", action="store_true", help="no ground-station link")
     cam = p.add_mutually_exclusive_group()
     cam.add_argument("--camera", default="unix:/tmp/mavrl-sim-camera.sock", metavar="ADDRESS",
                      help="camera stream address: unix:PATH or tcp:HOST:PORT (default unix:/tmp/mavrl-sim-camera.sock)")
@@ -88,7 +100,8 @@ def _run(args: argparse.Namespace) -> int:
     try:
         server = SimServer(cfg, world, speed=args.speed, listen=args.listen, send_to=args.send_to,
                            camera_address=None if args.no_camera else args.camera, on_statustext=statustext,
-                           signing_key=signing_key)
+                           signing_key=signing_key, gcs_listen=None if args.no_gcs else args.gcs_listen,
+                           gcs_send_to=None if args.no_gcs else args.gcs_send_to)
     except OSError as exc:
         print(f"mavrl sim: {exc}", file=sys.stderr)
         return 1

@@ -55,14 +55,32 @@ mode-after-disarm); OFFBOARD (6,0) follows SET_ATTITUDE_TARGET (type_mask 128: F
 - PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET on the parameters below (INT32 values carry the
   integer's bytes in the float field, as PX4 does).
 
+Ground-station side (PX4 SITL's second link, `gcs_listen` / `gcs_send_to`: listens on 18570, sends to 14550 where
+QGroundControl and MAVSDK listen; off unless given, `mavrl sim` turns it on)
+- it takes everything the companion link takes; a mode change or arming from it is the pilot's switch (the same
+  checks); `command_log` records every mode, arm, take-off, land and reposition request with the link it came on.
+- mission protocol (`mission.MissionServer`): upload (MISSION_COUNT -> MISSION_REQUEST_INT ... -> MISSION_ACK, items
+  checked where they enter, a stalled upload re-asked and abandoned), download, MISSION_CLEAR_ALL, current item
+  (MISSION_SET_CURRENT, MAV_CMD_DO_SET_MISSION_CURRENT), MISSION_CURRENT at 1 Hz. The mission is stored, not flown.
+- MAV_CMD_DO_REPOSITION as stock PX4: only with MAV_DO_REPOSITION_FLAGS_CHANGE_MODE (else UNSUPPORTED); it switches
+  to Hold and flies to the position (global frames; NaN fields keep the vehicle's own).
+- MANUAL_CONTROL is the pilot's RC (`manual`): in Position mode the sticks command velocities, centred sticks hold,
+  and on the ground, armed, a throttle above centre takes off.
+- forwarding (PX4's Mavlink::forward_message): a message not addressed to the autopilot alone passes to the other
+  link's peers that have been heard with the target's ids (all of them for a broadcast), as it came; heartbeats
+  stay; STATUSTEXT reaches ground stations only. A companion's STATUSTEXT thus reaches QGroundControl, and a
+  command addressed to the companion's component reaches the companion.
+
 PX4 parameters emulated (defaults as PX4; see `PX4_PARAMS`): COM_OF_LOSS_T, COM_OBL_RC_ACT,
 COM_DISARM_LAND, COM_DISARM_PRFLT, MIS_TAKEOFF_ALT, MPC_TKO_SPEED, MPC_LAND_SPEED, MPC_THR_HOVER,
+MPC_VEL_MANUAL, MPC_MAN_Y_MAX, MPC_HOLD_DZ, COM_RC_LOSS_T,
 MPC_XY_P, MPC_Z_P, MPC_XY_VEL_P_ACC, MPC_XY_VEL_I_ACC, MPC_Z_VEL_P_ACC, MPC_Z_VEL_I_ACC, MPC_XY_VEL_MAX,
 MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN, MPC_TILTMAX_AIR, MC_ROLL_P, MC_PITCH_P, MC_YAW_P, MC_ROLLRATE_MAX,
 MC_PITCHRATE_MAX, MC_YAWRATE_MAX, MAV_SYS_ID, MAV_COMP_ID, MAV_TYPE.
 
 Deviations from a real PX4, on purpose: the state estimate is the true state (no EKF warm-up, LOCAL_POSITION_NED
-reads 0 on the ground); the local NED origin is the world ENU origin (so world maps and telemetry share
+reads 0 on the ground); no AUTO.MISSION (a mission is stored for the companion to read, not
+flown); the local NED origin is the world ENU origin (so world maps and telemetry share
 coordinates; HOME_POSITION is the start point); POSCTL without RC holds position instead of sinking.
 
 Time: the sim clock starts at 0 at boot (time_boot_ms). `step(dt_s)` advances it in lockstep (and a
@@ -70,7 +88,7 @@ ManualClock passed in with it); `run(stop_event, speed)` / `start()` pace it aga
 own thread. Each CONTROL_RATE_HZ tick reads UDP input, runs the mode's controller, integrates the
 quadrotor and sends the telemetry that is due; messages due on one tick share one state conversion.
 Files: `ids`, `modes`, `params`, `setpoints`, `controllers`, `land_detector`, `commander`, `messages`,
-`streams`, `transport`, `fastframes`; the pure, socket-free ones can be used and tested alone.
+`streams`, `transport`, `fastframes`, `mission`, `manual`; the pure, socket-free ones can be used and tested alone.
 In-process (no MAVLink) callers can use `arm()`, `disarm()`, `set_mode((main, sub))` (the same checks as
 the commands) and read `state`, `mode`, `armed`, `crash`, `statustexts`.
 """

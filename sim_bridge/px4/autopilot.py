@@ -16,16 +16,18 @@ from pymavlink.dialects.v20 import common as mavlink
 from mavrl_deploy.clock import Clock, ManualClock, MonotonicClock
 from mavrl_deploy.config import DroneConfig
 from mavrl_deploy.frames import quat_from_yaw_enu, yaw_from_quat_enu_flu
-from sim_bridge.px4 import messages, setpoints
+from sim_bridge.px4 import manual, messages, setpoints
 from sim_bridge.px4.commander import Px4Commander
 from sim_bridge.px4.controllers import attitude_control, posvel_control
-from sim_bridge.px4.ids import CONTROL_RATE_HZ, DEFAULT_LISTEN, DEFAULT_SEND_TO, FORCE_MAGIC, SYSTEM_ID
-from sim_bridge.px4.messages import HOME_ALT_AMSL_M, TelemetryView, telemetry_view
+from sim_bridge.px4.ids import COMPONENT_ID, CONTROL_RATE_HZ, DEFAULT_LISTEN, DEFAULT_SEND_TO, FORCE_MAGIC, SYSTEM_ID
+from sim_bridge.px4.messages import HOME_ALT_AMSL_M, TelemetryView, enu_from_lat_lon, telemetry_view
+from sim_bridge.px4.mission import MissionServer
 from sim_bridge.px4.modes import (
     LANDED_ON_GROUND,
     MODE_LAND,
     MODE_LOITER,
     MODE_OFFBOARD,
+    MODE_POSCTL,
     MODE_TAKEOFF,
     decode_px4_custom_mode,
 )
@@ -37,6 +39,12 @@ from sim_bridge.quadrotor import CrashReport, Quadrotor
 
 # Hold modes brake to below this speed before latching the hold point (PX4's braking in position mode).
 HOLD_LATCH_SPEED_M_S = 0.3
+# MAV_CMD_DO_REPOSITION param2: the only flag PX4 knows; any other bit is UNSUPPORTED.
+REPOSITION_CHANGE_MODE = mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+INT32_MAX = 2**31 - 1
+# What changes the vehicle's mode or arming: the commands `command_log` records.
+MODE_AND_ARM_COMMANDS = (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_NAV_TAKEOFF,
+                         mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_DO_REPOSITION)
 
 
 class SimAutopilot(Px4Commander):
@@ -52,7 +60,8 @@ class SimAutopilot(Px4Commander):
                  start_enu_m=None, start_yaw_enu_rad: float = 0.0, seed: int | None = None,
                  on_crash: Callable[[CrashReport], None] | None = None,
                  on_statustext: Callable[[int, str], None] | None = None,
-                 signing_key: bytes | None = None) -> None:
+                 signing_key: bytes | None = None, gcs_listen: tuple[str, int] | None = None,
+                 gcs_send_to: tuple[str, int] | None = None) -> None:
         self.config = config
         self.world = world
         self.clock: Clock = clock if clock is not None else MonotonicClock()
@@ -70,6 +79,17 @@ class SimAutopilot(Px4Commander):
         self.listen_addr: tuple[str, int] = self._transport.listen_addr
         self.send_to = self._transport.send_to
         self._peers = self._transport.peers     # address -> Peer, everyone it answers
+        # The ground-station link (PX4 SITL: 18570 -> 14550), a second socket with its own peers.
+        self._gcs_transport: UdpTransport | None = None
+        if gcs_listen is not None:
+            try:
+                self._gcs_transport = UdpTransport(gcs_listen, gcs_send_to, signing_key, name="gcs")
+            except OSError:
+                self._transport.close()
+                raise
+        self.gcs_listen_addr = self._gcs_transport.listen_addr if self._gcs_transport is not None else None
+        self.gcs_send_to = self._gcs_transport.send_to if self._gcs_transport is not None else None
+        self.forwarded = 0              # messages passed from one link to the other (PX4's MAVLink forwarding)
         self.setpoints_rejected = 0     # offboard setpoints with an infinite or out-of-range field (ignored)
         self.handler_errors = 0         # messages whose handling raised (dropped; the autopilot serves on)
         self.step_errors = 0            # real-time steps that raised (counted; the thread goes on)
@@ -125,6 +145,12 @@ class SimAutopilot(Px4Commander):
         self._battery_used_mah = 0.0
         self._statustext_id = 0
         self._imu_last_vel = np.zeros(3)
+        self._sticks: manual.Sticks | None = None
+        self._stick_hold_stale = False
+        self.mission = MissionServer()
+        # Every mode, arm, take-off, land or reposition request that arrived, and from where:
+        # (sim time, link, source system, source component, MAV_CMD or "SET_MODE", MAV_RESULT).
+        self.command_log: list[tuple[float, str, int, int, int | str, int]] = []
         self.statustexts: list[tuple[float, int, str]] = []
         self._telem: TelemetryView | None = None
         self._telem_state = None
@@ -133,6 +159,8 @@ class SimAutopilot(Px4Commander):
     def close(self) -> None:
         self.stop()
         self._transport.close()
+        if self._gcs_transport is not None:
+            self._gcs_transport.close()
 
     def __enter__(self) -> SimAutopilot:
         return self
@@ -236,16 +264,48 @@ class SimAutopilot(Px4Commander):
         """Unsigned, wrongly signed or replayed messages while signing is on."""
         return self._transport.signature_rejected
 
+    def _transports(self) -> list[UdpTransport]:
+        return [self._transport] if self._gcs_transport is None else [self._transport, self._gcs_transport]
+
     def _receive(self) -> None:
-        for msg, peer in self._transport.receive(self.time_s):
-            try:
-                self._handle(msg, peer)
-            except Exception as exc:  # noqa: BLE001 - one message must not take the autopilot down
-                self.handler_errors += 1
-                self.last_error = f"{msg.get_type()}: {type(exc).__name__}: {exc}"
+        for transport in self._transports():
+            for msg, peer in transport.receive(self.time_s):
+                try:
+                    self._forward(msg, peer)
+                    self._handle(msg, peer)
+                except Exception as exc:  # noqa: BLE001 - one message must not take the autopilot down
+                    self.handler_errors += 1
+                    self.last_error = f"{msg.get_type()}: {type(exc).__name__}: {exc}"
+        for peer, reply in self.mission.tick(self.time_s):
+            self._send(reply, peer=peer)
 
     def _send(self, msg, gcs_only: bool = False, peer: Peer | None = None) -> None:
-        self._transport.send(msg, gcs_only, peer)
+        if peer is not None:
+            (self._gcs_transport if peer.link == "gcs" and self._gcs_transport is not None
+             else self._transport).send(msg, gcs_only, peer)
+            return
+        for transport in self._transports():
+            transport.send(msg, gcs_only)
+
+    def _forward(self, msg, peer: Peer) -> None:
+        """PX4's Mavlink::forward_message: a message not addressed to this autopilot alone goes on to the other link,
+        to the peers that have been heard with the target's ids (all of them for a broadcast); heartbeats stay, and a
+        STATUSTEXT goes to ground stations only. The bytes go as they came (sender ids, signature)."""
+        sysid, compid = msg.get_srcSystem(), msg.get_srcComponent()
+        if len(peer.seen) < 64:
+            peer.seen.add((sysid, compid))
+        if self._gcs_transport is None or msg.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            return
+        tsys = int(getattr(msg, "target_system", 0) or 0)
+        tcomp = int(getattr(msg, "target_component", 0) or 0)
+        if tsys == SYSTEM_ID and tcomp == COMPONENT_ID:
+            return
+        other = self._gcs_transport if peer.link != "gcs" else self._transport
+        targets = [p for p in other.peers.values()
+                   if tsys == 0 or (tsys, tcomp) in p.seen or (tcomp == 0 and any(s == tsys for s, _ in p.seen))]
+        if targets:
+            self.forwarded += 1
+            other.send_raw(bytes(msg.get_msgbuf()), msg.get_msgId() == mavlink.MAVLINK_MSG_ID_STATUSTEXT, targets)
 
     def statustext(self, severity: int, text: str) -> None:
         """STATUSTEXT to ground-station links only (PX4), in 50-character chunks."""
@@ -266,18 +326,27 @@ class SimAutopilot(Px4Commander):
             if msg.type == mavlink.MAV_TYPE_GCS:
                 peer.is_gcs = True
             return
-        target = getattr(msg, "target_system", 0)
+        target = getattr(msg, "target_system", getattr(msg, "target", 0))
         if target not in (0, SYSTEM_ID):
+            return
+        # A message for another component of this system (the companion) is the forwarding's, not ours (PX4 Commander).
+        if getattr(msg, "target_component", 0) not in (0, COMPONENT_ID):
             return
         if mid == mavlink.MAVLINK_MSG_ID_COMMAND_LONG:
             params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
-            self._command(msg.command, params, msg, peer)
+            self._command(msg.command, params, msg, peer, mavlink.MAV_FRAME_GLOBAL)
         elif mid == mavlink.MAVLINK_MSG_ID_COMMAND_INT:
             params = (msg.param1, msg.param2, msg.param3, msg.param4, float(msg.x), float(msg.y), msg.z)
-            self._command(msg.command, params, msg, peer)
+            self._command(msg.command, params, msg, peer, int(msg.frame))
         elif mid == mavlink.MAVLINK_MSG_ID_SET_MODE:
             result = self._set_mode_request(msg.base_mode, *decode_px4_custom_mode(msg.custom_mode))
+            self._log_command("SET_MODE", result, msg, peer)
             self._ack(mavlink.MAV_CMD_DO_SET_MODE, result, msg, peer)
+        elif mid == mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL:
+            self._sticks = manual.sticks_from_manual_control(msg, self.time_s)
+        elif mid in _MISSION_HANDLERS:
+            for reply in _MISSION_HANDLERS[mid](self, msg, peer):
+                self._send(reply, peer=peer)
         elif mid == mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
             self._on_attitude_target(msg)
         elif mid == mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
@@ -297,12 +366,64 @@ class SimAutopilot(Px4Commander):
         elif mid == mavlink.MAVLINK_MSG_ID_PARAM_SET:
             self._param_set(msg, peer)
 
+    def _log_command(self, command: int | str, result: int, msg, peer: Peer) -> None:
+        self.command_log.append((self.time_s, peer.link, msg.get_srcSystem(), msg.get_srcComponent(), command, result))
+
+    def _mission_set_current(self, msg, peer: Peer) -> list:
+        if not self.mission.set_current(int(msg.seq)):
+            self.statustext(mavlink.MAV_SEVERITY_ERROR, "WPCUR cmd: not updated")
+            return []
+        return [self.mission.mission_current()]
+
+    def _reposition(self, p: tuple, frame: int, is_int: bool) -> int:
+        """MAV_CMD_DO_REPOSITION as stock PX4: only with the change-mode flag (param2 bit 0; else UNSUPPORTED), then
+        Hold, flying to lat/lon (NaN: where it is) at the altitude (AMSL in MAV_FRAME_GLOBAL[_INT], above home in the
+        RELATIVE_ALT frames; NaN: its own), heading param4 degrees (NaN: keep). On the ground only the mode changes."""
+        flags = whole_command_param(p[1], 0xFFFF)
+        if flags is None or flags & ~REPOSITION_CHANGE_MODE or not flags & REPOSITION_CHANGE_MODE:
+            return mavlink.MAV_RESULT_UNSUPPORTED
+        int_frames = (mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+        rel_frames = (mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+        if frame not in (mavlink.MAV_FRAME_GLOBAL,) + rel_frames + int_frames[:1]:
+            return mavlink.MAV_RESULT_DENIED
+        lat, lon, alt = p[4], p[5], p[6]
+        if is_int and (lat == INT32_MAX or lon == INT32_MAX):  # COMMAND_INT's "x, y unused"
+            lat = lon = math.nan
+        if any(math.isinf(v) for v in (lat, lon, alt, p[3])):
+            return mavlink.MAV_RESULT_DENIED
+        here = self.quad.state.pos_enu_m
+        target = [float(here[0]), float(here[1]), float(here[2])]
+        if math.isfinite(lat) and math.isfinite(lon):
+            scale = 1.0 if is_int else 1e7      # COMMAND_INT: degrees * 1e7 already; COMMAND_LONG: degrees
+            lat_e7, lon_e7 = lat * scale, lon * scale
+            if abs(lat_e7) > 90e7 or abs(lon_e7) > 180e7:
+                return mavlink.MAV_RESULT_DENIED
+            target[0], target[1] = enu_from_lat_lon(lat_e7, lon_e7)
+        if math.isfinite(alt):
+            target[2] = self.home_enu_m[2] + (alt if frame in rel_frames else alt - HOME_ALT_AMSL_M)
+        result = self._set_mode_request(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *MODE_LOITER)
+        if result == mavlink.MAV_RESULT_ACCEPTED and self.armed and self.landed_state != LANDED_ON_GROUND:
+            self._hold_pos = tuple(target)
+            if math.isfinite(p[3]):
+                self._hold_yaw = math.radians(90.0 - p[3])   # param4: heading, degrees clockwise from north
+        return result
+
     def _ack(self, command: int, result: int, msg, peer: Peer) -> None:
         self._send(mavlink.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(),
                                                         msg.get_srcComponent()), peer=peer)
 
-    def _command(self, command: int, p: tuple, msg, peer: Peer) -> None:
-        if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+    def _command(self, command: int, p: tuple, msg, peer: Peer, frame: int) -> None:
+        if command == mavlink.MAV_CMD_DO_REPOSITION:
+            result = self._reposition(p, frame, msg.get_msgId() == mavlink.MAVLINK_MSG_ID_COMMAND_INT)
+        elif command == mavlink.MAV_CMD_DO_SET_MISSION_CURRENT:
+            seq = whole_command_param(p[0], 0xFFFF)
+            result = (mavlink.MAV_RESULT_ACCEPTED if seq is not None and self.mission.set_current(seq)
+                      else mavlink.MAV_RESULT_DENIED)
+            self._ack(command, result, msg, peer)
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                self._send(self.mission.mission_current(), peer=peer)
+            return
+        elif command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             force = abs(p[1] - FORCE_MAGIC) < 0.5
             if not math.isfinite(p[0]):
                 result = mavlink.MAV_RESULT_DENIED
@@ -337,6 +458,8 @@ class SimAutopilot(Px4Commander):
             return
         else:
             result = mavlink.MAV_RESULT_UNSUPPORTED
+        if command in MODE_AND_ARM_COMMANDS:
+            self._log_command(command, result, msg, peer)
         self._ack(command, result, msg, peer)
 
     def _build_message(self, msg_id: int):
@@ -408,6 +531,18 @@ class SimAutopilot(Px4Commander):
             else:
                 rates, thrust = self._posvel_control(self.quad.state, dt, sp.pos_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2,
                                                      sp.yaw_enu_rad, sp.yaw_rate_enu_rad_s)
+        elif self.mode == MODE_POSCTL and not (sticks := manual.position_mode_setpoint(
+                self._sticks, self.time_s, self._hold_yaw, self.params)).centred and (not landed or sticks.wants_takeoff):
+            # The pilot's sticks: velocity per deflected axis, the others held where they are.
+            st = self.quad.state
+            if self._hold_pos is None:
+                self._hold_pos = tuple(st.pos_enu_m.tolist())
+            vel = sticks.vel_enu_m_s
+            pos = tuple(math.nan if vel[i] == vel[i] else self._hold_pos[i] for i in range(3))
+            self._hold_pos = tuple(float(st.pos_enu_m[i]) if vel[i] == vel[i] else self._hold_pos[i] for i in range(3))
+            self._hold_yaw += sticks.yaw_rate_enu_rad_s * dt
+            rates, thrust = self._posvel_control(st, dt, pos, vel, nan3, self._hold_yaw, math.nan)
+            self._stick_hold_stale = True
         elif landed and self.mode != MODE_TAKEOFF:
             rates, thrust = zero, 0.0  # armed on the ground: motors at idle, no take-off
         elif self.mode == MODE_TAKEOFF:
@@ -429,6 +564,9 @@ class SimAutopilot(Px4Commander):
             rates, thrust = self._posvel_control(st, dt, pos, vel, nan3, self._hold_yaw, math.nan)
         else:  # POSCTL and AUTO.LOITER: brake, then hold the point where it stopped
             st = self.quad.state
+            if self._stick_hold_stale:   # sticks just centred: brake first, then latch the new hold point (PX4)
+                self._hold_pos = None
+                self._stick_hold_stale = False
             hold = self._hold_point(st)
             if hold is None:
                 rates, thrust = self._posvel_control(st, dt, nan3, zero, nan3, self._hold_yaw, math.nan)
@@ -476,6 +614,7 @@ class SimAutopilot(Px4Commander):
              lambda: messages.home_position(self.home_enu_m, self.home_yaw_enu_rad)),
             (m.MAVLINK_MSG_ID_BATTERY_STATUS, 0.5,
              lambda: messages.battery_status(*self._battery(), self._battery_used_mah)),
+            (m.MAVLINK_MSG_ID_MISSION_CURRENT, 1.0, self.mission.mission_current),
         ]
         return StreamSchedule(table, self._steps_per_tick * self._pdt)
 
@@ -499,3 +638,17 @@ class SimAutopilot(Px4Commander):
     def _battery(self) -> tuple[float, float, float]:
         sim = self.config.sim
         return messages.battery(sim.battery_cells, sim.battery_capacity_mah, self._battery_used_mah, self.quad.thrust_n)
+
+
+# The mission protocol's messages -> MissionServer (each returns the replies for the sender).
+_MISSION_HANDLERS = {
+    mavlink.MAVLINK_MSG_ID_MISSION_COUNT: lambda ap, msg, peer: ap.mission.on_count(msg, peer, ap.time_s),
+    mavlink.MAVLINK_MSG_ID_MISSION_ITEM_INT: lambda ap, msg, peer: ap.mission.on_item(msg, peer, ap.time_s),
+    mavlink.MAVLINK_MSG_ID_MISSION_ITEM: lambda ap, msg, peer: ap.mission.on_item(msg, peer, ap.time_s),
+    mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: lambda ap, msg, peer: ap.mission.on_request_list(msg),
+    mavlink.MAVLINK_MSG_ID_MISSION_REQUEST_INT: lambda ap, msg, peer: ap.mission.on_request(msg),
+    mavlink.MAVLINK_MSG_ID_MISSION_REQUEST: lambda ap, msg, peer: ap.mission.on_request(msg),
+    mavlink.MAVLINK_MSG_ID_MISSION_CLEAR_ALL: lambda ap, msg, peer: ap.mission.on_clear_all(msg),
+    mavlink.MAVLINK_MSG_ID_MISSION_ACK: lambda ap, msg, peer: ap.mission.on_ack(msg) or [],
+    mavlink.MAVLINK_MSG_ID_MISSION_SET_CURRENT: lambda ap, msg, peer: ap._mission_set_current(msg, peer),
+}

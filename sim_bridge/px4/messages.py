@@ -142,6 +142,13 @@ def lat_lon(pos_enu) -> tuple[int, int]:
     return int(round(lat * 1e7)), int(round(lon * 1e7))
 
 
+def enu_from_lat_lon(lat_e7: float, lon_e7: float) -> tuple[float, float]:
+    """East, north (m) of a latitude, longitude (1e-7 deg): the inverse of lat_lon."""
+    north = math.radians(lat_e7 * 1e-7 - HOME_LAT_DEG) * EARTH_RADIUS_M
+    east = math.radians(lon_e7 * 1e-7 - HOME_LON_DEG) * EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))
+    return east, north
+
+
 def global_position_int(t: TelemetryView, home_up_m: float):
     lat, lon = lat_lon(t.pos_enu)
     v = t.vel_ned

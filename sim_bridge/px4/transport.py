@@ -10,7 +10,7 @@ from __future__ import annotations
 import socket
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -52,13 +52,16 @@ class Peer:
     is_gcs: bool = False
     last_heard_s: float = -1.0
     authenticated: bool = False     # signing on: at least one message from it passed the signature check
+    link: str = "onboard"           # which of the autopilot's links it talks on ("onboard", "gcs")
+    seen: set = field(default_factory=set)  # (system, component) ids heard from it, for PX4's forwarding rule
 
 
 class UdpTransport:
     """Non-blocking UDP: `receive(now_s)` yields (message, peer) for what arrived; `send` packs and sends."""
 
     def __init__(self, listen: tuple[str, int], send_to: tuple[str, int] | None,
-                 signing_key: bytes | None = None) -> None:
+                 signing_key: bytes | None = None, name: str = "onboard") -> None:
+        self.name = name
         self.mav = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
         self.signing = make_signing(signing_key) if signing_key is not None else None
         if self.signing is not None:
@@ -94,7 +97,7 @@ class UdpTransport:
             else:
                 parser = mavlink.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=COMPONENT_ID)
             parser.robust_parsing = True
-            peer = Peer(addr, parser, authenticated=self.signing is None or addr == self.send_to)
+            peer = Peer(addr, parser, authenticated=self.signing is None or addr == self.send_to, link=self.name)
             self.peers[addr] = peer
         return peer
 
@@ -133,7 +136,12 @@ class UdpTransport:
         """To `peer`, or to every authenticated peer (ground stations only with gcs_only)."""
         buf = msg.pack(self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
-        targets = [peer] if peer is not None else list(self.peers.values())
+        self.send_raw(buf, gcs_only, [peer] if peer is not None else None)
+
+    def send_raw(self, buf: bytes, gcs_only: bool = False, peers: list[Peer] | None = None) -> None:
+        """Bytes as they are (a forwarded message keeps its sender's ids and signature) to `peers`, or to every
+        authenticated peer (ground stations only with gcs_only)."""
+        targets = peers if peers is not None else list(self.peers.values())
         for p in targets:
             if (gcs_only and not p.is_gcs) or not p.authenticated:
                 continue
