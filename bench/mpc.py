@@ -82,7 +82,8 @@ def pct(samples: list[float], q: float) -> float:
 def fly(airframe, mpc_cfg, ticks, seed, mpc=None, ipopt=None, ipopt_every=0, progress=None):
     """Closed loop at 100 Hz; returns per-tick controller ms, IPOPT ms, accel errors and reasons."""
     from mavrl_deploy.frames import heading_to_world, yaw_from_quat_enu_flu
-    from mavrl_deploy.mpc import MpcState, geometric_command
+    from mavrl_deploy.mpc.fallback import geometric_command
+    from mavrl_deploy.mpc.records import MpcState
     from mavrl_deploy.records import PolicyAction
     from sim_bridge.quadrotor import Quadrotor
 
@@ -141,8 +142,10 @@ def main(argv: list[str] | None = None) -> int:
     cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {cpu})
 
+    from ipopt_reference import IpoptReference  # bench/, this script's folder
+
     from mavrl_deploy.config import load_sim_config
-    from mavrl_deploy.mpc import AccelMpc, IpoptReference
+    from mavrl_deploy.mpc.controller import AccelMpc
     from sim_bridge.quadrotor import implied_thrust_curve_quadratic
 
     cfg = load_sim_config()

@@ -348,7 +348,7 @@ def airframe_values(fit: HoverFit) -> dict:
 def check_config(cfg: DroneConfig, train_hfov_deg: float = TRAIN_HFOV_DEG, valid_vfov_deg: float = 58.0) -> list[Finding]:
     """Physical sanity of a schema-valid calibration: thrust model, tilt/rate limits vs what the policy asks,
     camera field of view vs the network's, safety and MPC numbers that contradict each other."""
-    from mavrl_deploy.mpc import thrust_curve_coeffs
+    from mavrl_deploy.thrust_curve import thrust_curve_coeffs
 
     out: list[Finding] = []
     af, cam = cfg.airframe, cfg.camera

@@ -223,7 +223,7 @@ class EstimatorConfig:
 
 @dataclass(frozen=True)
 class MpcConfig:
-    """The acceleration -> rates/thrust MPC (mpc.py)."""
+    """The acceleration -> rates/thrust MPC (mpc/)."""
 
     horizon_steps: int = spec(10, 5, 100, "shooting intervals")
     horizon_s: float = spec(1.0, 0.1, 5.0, "prediction horizon")

@@ -280,7 +280,7 @@ def load_policy_and_mpc(cfg: DroneConfig, model_dir: str | Path, print_fn=None):
     gets the line naming the model loaded and its manifest's sha256."""
     from mavrl_deploy.model_fit import check_model_fits_config
     from mavrl_deploy.model_location import describe_model
-    from mavrl_deploy.mpc import AccelMpc
+    from mavrl_deploy.mpc.controller import AccelMpc
     from mavrl_deploy.policy import OnnxPolicy
 
     policy = OnnxPolicy.load(resolve_model(model_dir), cfg.policy)

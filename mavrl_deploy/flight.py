@@ -806,7 +806,7 @@ class FlightLoop:
         return PolicyAction(acc, a.yaw_rate_rad_s)
 
     def _do_policy(self, d: Directive, now: float, tm) -> None:
-        from mavrl_deploy.mpc import MpcState
+        from mavrl_deploy.mpc.records import MpcState
 
         if self.starvation.starved:
             try:

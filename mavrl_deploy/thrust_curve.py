@@ -1,4 +1,4 @@
-"""The normalised-thrust curve shared by the MPC (mavrl_deploy/mpc.py) and the sim quadrotor (sim_bridge/quadrotor.py)."""
+"""The normalised-thrust curve shared by the MPC (mavrl_deploy/mpc/) and the sim quadrotor (sim_bridge/quadrotor.py)."""
 
 from __future__ import annotations
 

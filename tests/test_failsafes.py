@@ -241,7 +241,7 @@ def test_geofence_floor_breach_brakes_upwards_then_lands(flight_models, empty_wo
 def test_nonfinite_mpc_output_brakes_on_position_control(flight_models, empty_world, tmp_path):
     """AccelMpc never returns NaN by contract; a broken solver that does must still end landed."""
     from mavrl_deploy.dryrun import fly_lockstep
-    from mavrl_deploy.mpc import MpcResult
+    from mavrl_deploy.mpc.records import MpcResult
     from mavrl_deploy.records import RateThrustCommand
 
     cfg = small_config(brake_timeout_s=2.0)

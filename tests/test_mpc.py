@@ -1,4 +1,4 @@
-"""The embedded MPC (mavrl_deploy/mpc.py): hand-computed math, the NLP against IPOPT, bad input, the fallback,
+"""The embedded MPC (mavrl_deploy/mpc/): hand-computed math, the NLP against IPOPT, bad input, the fallback,
 the code-generation cache, and closed-loop acceptance at 100 Hz against the simulated quadrotor."""
 
 import dataclasses
@@ -14,6 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from bench.ipopt_reference import IpoptReference
 from mavrl_deploy.config import CALIBRATION_DIR, ConfigError, MpcConfig, from_dict, load_config, load_sim_config
 from mavrl_deploy.frames import (
     heading_to_world,
@@ -23,24 +24,16 @@ from mavrl_deploy.frames import (
     rates_flu_to_frd,
     yaw_from_quat_enu_flu,
 )
-from mavrl_deploy.mpc import (
-    GRAVITY_M_S2,
-    REASONS,
-    AccelMpc,
-    IpoptReference,
-    MpcProblem,
-    MpcState,
-    body_z_rate_for_yaw_rate,
-    geometric_command,
-    mpc_limits,
-    problem_key,
-    shape_reference,
-    thrust_curve_coeffs,
-    thrust_newton_to_norm,
-    thrust_norm_to_newton,
-    time_grid,
-)
+from mavrl_deploy.mpc.codegen import problem_key
+from mavrl_deploy.mpc.controller import AccelMpc
+from mavrl_deploy.mpc.fallback import geometric_command
+from mavrl_deploy.mpc.layout import GRAVITY_M_S2, REASONS
+from mavrl_deploy.mpc.limits import mpc_limits, thrust_newton_to_norm, thrust_norm_to_newton
+from mavrl_deploy.mpc.problem import MpcProblem, time_grid
+from mavrl_deploy.mpc.records import MpcState
+from mavrl_deploy.mpc.reference import body_z_rate_for_yaw_rate, shape_reference
 from mavrl_deploy.records import PolicyAction, RateThrustCommand
+from mavrl_deploy.thrust_curve import thrust_curve_coeffs
 from sim_bridge import quadrotor as simquad
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -381,7 +374,7 @@ def test_without_a_compiler_it_runs_interpreted(airframe, mpc_cfg, tmp_path, mon
 def test_compiled_library_is_cached_across_processes(mpc_factory, codegen_dir):
     mpc_factory()  # compiled into codegen_dir (or already there)
     code = ("import logging, sys; logging.basicConfig(level=logging.INFO, stream=sys.stdout)\n"
-            "from mavrl_deploy.config import load_sim_config; from mavrl_deploy.mpc import AccelMpc\n"
+            "from mavrl_deploy.config import load_sim_config; from mavrl_deploy.mpc.controller import AccelMpc\n"
             "from sim_bridge.quadrotor import implied_thrust_curve_quadratic as k; import dataclasses\n"
             "cfg = load_sim_config(); af = dataclasses.replace(cfg.airframe, thrust_curve_quadratic=k(cfg.airframe))\n"
             f"m = AccelMpc(af, cfg.mpc, codegen_dir={str(codegen_dir)!r}); print('backend', m.backend)\n")

@@ -11,7 +11,8 @@ import pytest
 
 from mavrl_deploy.config import load_sim_config
 from mavrl_deploy.mavlink.signing import SigningKeyError, load_signing_key
-from mavrl_deploy.mpc import AccelMpc, cache_problem
+from mavrl_deploy.mpc.codegen import cache_problem
+from mavrl_deploy.mpc.controller import AccelMpc
 
 as_root = pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() != 0, reason="chown to another user needs root")
 

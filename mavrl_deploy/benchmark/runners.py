@@ -230,7 +230,7 @@ def _bench_drone_config(path: str = ""):
 def _full_stack(stack, cfg) -> tuple[Any, Any]:
     key = ("full", stack.name, stack.kind, stack.model_dir, id(cfg))  # cfg is cached per file: a stable id
     if key not in _CACHE:
-        from mavrl_deploy.mpc import AccelMpc
+        from mavrl_deploy.mpc.controller import AccelMpc
 
         if stack.kind == "reactive":
             from mavrl_deploy.benchmark.reactive import ReactivePolicy

@@ -69,7 +69,7 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.model_fit import check_model_fits_config
     from mavrl_deploy.model_location import describe_model, model_dir_for, model_metadata
-    from mavrl_deploy.mpc import AccelMpc
+    from mavrl_deploy.mpc.controller import AccelMpc
     from mavrl_deploy.policy import OnnxPolicy
     from mavrl_deploy.safety import Phase
     from mavrl_deploy.systemd_notify import SystemdNotifier
