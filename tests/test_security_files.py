@@ -72,7 +72,7 @@ def test_private_cache_loads_and_a_new_one_is_created_private(built_cache, tmp_p
     assert AccelMpc(sim.airframe, sim.mpc, codegen_dir=_copy_cache(built_cache, tmp_path / "c")).backend == "compiled"
     assert cache_problem(tmp_path / "absent", "x") is None
     fresh = tmp_path / "fresh" / "mpc"
-    from mavrl_deploy import mpc as mpc_module
+    from mavrl_deploy.mpc import codegen as mpc_module
 
     problem = mpc_module.MpcProblem(sim.airframe, sim.mpc)
     assert mpc_module._compile(problem.build_rti(), fresh / "lib.so") is None
