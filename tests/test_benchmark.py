@@ -260,6 +260,7 @@ def _check_outputs(out, n_trials, stacks):
     assert "permutation" in (out / "summary.md").read_text()
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_tiny_kinematic_bench_on_two_processes(tmp_path):
     out = tmp_path / "kin"
@@ -272,6 +273,7 @@ def test_tiny_kinematic_bench_on_two_processes(tmp_path):
     _check_outputs(out, 4, ["default", "reactive"])
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_tiny_full_bench(tmp_path):
     out = tmp_path / "full"

@@ -97,6 +97,7 @@ def test_missing_model_says_what_to_do(tmp_path):
 # Two real-time processes on a 2-core machine: a neighbour that takes the CPU for a few hundred ms
 # starves the 100 Hz loop (the failure the starvation failsafe makes graceful: tests/test_loop_starvation.py).
 # Rerun, and count it, rather than loosen the 50 Hz and arrival requirements.
+@pytest.mark.slow
 @pytest.mark.integration
 @pytest.mark.flaky(reruns=2)
 def test_two_process_mission_takeoff_goal_landing(flight_models, mission, tmp_path):
@@ -163,6 +164,7 @@ def test_lockstep_dry_run_flies_the_same_mission_in_one_process(flight_models, m
     assert any(m.get("model_manifest_sha256") == sha for m in s.metadata.values()), s.metadata
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_sigkill_log_reads_to_last_flushed_second(flight_models, mission, tmp_path):
     out = tmp_path / "kill"
@@ -189,6 +191,7 @@ def test_sigkill_log_reads_to_last_flushed_second(flight_models, mission, tmp_pa
     assert {"/telemetry", "/setpoint", "/supervisor/event", "/loop_timing"} <= set(s.topics)
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_sigterm_mid_flight_lands_and_closes_log(flight_models, mission, tmp_path):
     out = tmp_path / "term"

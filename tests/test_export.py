@@ -121,6 +121,7 @@ def test_torch_copy_lets_fine_tuning_start_from_the_model_folder(exported):
             assert k1 == k2 and torch.equal(v1, v2)
 
 
+@pytest.mark.slow
 def test_exported_folder_runs_in_the_runtime_like_torch(exported, rendered):
     _, ckpt, report = exported
     vae, memory, actor, cfg = load_checkpoint(ckpt)

@@ -64,6 +64,7 @@ def test_ten_percent_loss_flies_on_and_arrives(flight_models, empty_world, tmp_p
     assert_safe_end(f, "landed")
 
 
+@pytest.mark.slow
 def test_fifty_percent_loss_brakes_and_recovers_never_crashes(flight_models, empty_world, tmp_path):
     cfg = small_config()
     window = {}

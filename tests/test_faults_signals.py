@@ -94,6 +94,7 @@ def fly_until_avoid(flight_models, tmp_path, sig: int):
         server.close()
 
 
+@pytest.mark.slow
 def test_sigkill_mid_flight_the_autopilot_failsafe_holds_and_the_log_reads_to_the_last_flush(flight_models, tmp_path):
     from sim_bridge.px4.modes import MODE_POSCTL
 
@@ -118,6 +119,7 @@ def test_sigkill_mid_flight_the_autopilot_failsafe_holds_and_the_log_reads_to_th
     assert s.end_s >= t_kill - cfg.logging.flush_period_s - 0.5, (s.end_s, t_kill)
 
 
+@pytest.mark.slow
 def test_sigterm_mid_flight_lands_disarms_and_closes_the_log(flight_models, tmp_path):
     out, rc, ap, t_sig, samples, log_dir, t_kill, cfg = fly_until_avoid(flight_models, tmp_path, signal.SIGTERM)
     assert rc == 0 and "ended in done" in out, out

@@ -33,6 +33,7 @@ def load_soak():
     return mod
 
 
+@pytest.mark.slow
 def test_short_soak_loses_no_log_message_and_reports_every_figure(flight_models, tmp_path, capsys):
     soak = load_soak()
     results = tmp_path / "soak.json"

@@ -132,6 +132,7 @@ def test_published_from_names_the_run_never_a_machine_path(tmp_path):
     assert published_from(run, tmp_path / "elsewhere" / "ckpt_1298800") == "ckpt_1298800"
 
 
+@pytest.mark.slow
 def test_tiny_pipeline_end_to_end_resume_and_publish(tmp_path, capsys):
     """Every stage at a tiny budget through the CLI (real worlds, camera, depth preprocessing, SB3 PPO)."""
     from mavrl_deploy.cli import main

@@ -133,6 +133,7 @@ def test_loop_feeds_watchdog_and_stops_when_stalled(flight_models, sim_server, t
     assert loop.stats.overruns >= 1 and loop.stats.overrun_ms_max >= (stall_s - 0.15) * 1e3
 
 
+@pytest.mark.slow
 def test_fly_daemon_notifies_and_lands_on_sigterm(flight_models, sim_server, tmp_path):
     from mavrl_deploy.dryrun import config_to_toml
 
