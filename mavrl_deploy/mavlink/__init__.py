@@ -10,6 +10,8 @@
 - `dialects`: PX4 and ArduPilot encodings of modes and thrust.
 - `signing`: the signing key file and the strict signature check.
 - `commands`: COMMAND_LONG in flight, resent and resolved from COMMAND_ACK.
+- `mission`: goals from the ground station: the autopilot's mission read back (mission protocol) and
+  MAV_CMD_DO_REPOSITION, as ENU waypoints checked where they enter.
 - `link`: `MavlinkLink`, the transport the flight loop owns.
 
 Everything NED/FRD stops here: telemetry is converted through `frames.py` on the way in, and

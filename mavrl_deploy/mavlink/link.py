@@ -34,6 +34,7 @@ from mavrl_deploy.config import MavlinkConfig
 from mavrl_deploy.mavlink.commands import FORCE_ARM_MAGIC, IN_PROGRESS_TIMEOUTS, LATE_TEXT_S, PendingCommand
 from mavrl_deploy.mavlink.dialects import ArduPilotDialect, Px4Dialect, make_dialect
 from mavrl_deploy.mavlink.errors import HeartbeatTimeout, MavlinkError
+from mavrl_deploy.mavlink.mission import HomeGlobal, MissionDownload, MissionError
 from mavrl_deploy.mavlink.modes import FlightMode
 from mavrl_deploy.mavlink.parser import TelemetryParser
 from mavrl_deploy.mavlink.peer_lock import PeerLock
@@ -103,6 +104,7 @@ class MavlinkLink:
         self._silenced: set[int] = set()        # message ids we turned off (restore_streams turns them back on)
         self._dialect: Px4Dialect | ArduPilotDialect | None = None
         self.signing = False
+        self._text_id = 0                       # STATUSTEXT id of the last chunked text (0: a text in one message)
         if cfg.signing_key_file:
             self.setup_signing(cfg.signing_key_file)
 
@@ -334,6 +336,72 @@ class MavlinkLink:
                 self.cfg.target_system, self.cfg.target_component, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                 float(m), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
         self._silenced.clear()
+
+    # -- the ground station: mission, commands for us, STATUSTEXT ---------------------------------------
+
+    @property
+    def home_global(self) -> HomeGlobal | None:
+        """HOME_POSITION on the globe (None before it arrived): what mission goals are placed against."""
+        return self._parser.home_global
+
+    @property
+    def mission_current(self) -> tuple[int, int] | None:
+        """The autopilot's MISSION_CURRENT (seq, total; total 0xFFFF = no mission), None before one arrived."""
+        return self._parser.mission_current
+
+    def read_mission(self, on_wait: Callable[[], None] | None = None) -> list:
+        """Download the autopilot's mission (MISSION_ITEM_INT messages, in order), polling until it is in (calling
+        `on_wait` meanwhile, so the caller keeps streaming); raises MissionError when the autopilot refuses or stops
+        answering (MissionDownload's retries)."""
+        download = MissionDownload(self.cfg.target_system, self.cfg.target_component)
+        self._parser.mission_msgs.clear()
+        for msg in download.start(self._clock.now()):
+            self.send_message(msg)
+        while download.active:
+            self._keep(self.poll())
+            now = self._clock.now()
+            while self._parser.mission_msgs and download.active:
+                _, msg = self._parser.mission_msgs.popleft()
+                for reply in download.on_message(msg, now):
+                    self.send_message(reply)
+            for reply in download.tick(now):
+                self.send_message(reply)
+            if not download.active:
+                break
+            if on_wait is not None:
+                on_wait()
+            self._clock.sleep_until(now + 0.005)
+        if download.error:
+            raise MissionError(f"{self.cfg.url}: {download.error}")
+        return list(download.items)
+
+    def take_commands(self) -> list:
+        """The COMMAND_LONG / COMMAND_INT messages addressed to our component since the last call (the caller
+        acts on them and answers each with ack_command)."""
+        out = [msg for _, msg in self._parser.commands_for_us]
+        self._parser.commands_for_us.clear()
+        return out
+
+    def ack_command(self, msg, result: int) -> bool:
+        """COMMAND_ACK for a command someone sent us, to its sender."""
+        return self._send(lambda: self._conn.mav.command_ack_send(
+            int(msg.command), int(result), 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def send_statustext(self, severity: int, text: str) -> bool:
+        """STATUSTEXT from our component (the autopilot forwards it to the ground station; PX4 only to links
+        that sent a GCS heartbeat): MAVLink 2 chunks of 50 bytes sharing an id, as PX4 sends them."""
+        raw = text.encode("utf-8", "replace")[:50 * 255]
+        chunks = [raw[i:i + 50] for i in range(0, max(len(raw), 1), 50)]
+        self._text_id = self._text_id % 65535 + 1 if len(chunks) > 1 else 0
+        ok = True
+        for seq, chunk in enumerate(chunks):
+            ok = self._send(lambda c=chunk, n=seq: self._conn.mav.statustext_send(int(severity), c, self._text_id, n)) \
+                and ok
+        return ok
+
+    def send_message(self, msg) -> bool:
+        """Any pymavlink message, from our ids (the mission protocol's requests and acks)."""
+        return self._send(lambda: self._conn.mav.send(msg))
 
     # -- setpoints ---------------------------------------------------------------------------------
 

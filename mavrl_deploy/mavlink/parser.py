@@ -10,6 +10,7 @@ import numpy as np
 
 from mavrl_deploy import frames
 from mavrl_deploy.mavlink.clock_map import BootClockMap
+from mavrl_deploy.mavlink.mission import HomeGlobal
 from mavrl_deploy.mavlink.modes import UNKNOWN_MODE, FlightMode, LandedState, decode_landed_state, decode_mode
 from mavrl_deploy.mavlink.telemetry import LinkStats, Telemetry
 from mavrl_deploy.mavlink.wire import mavlink
@@ -41,6 +42,10 @@ class TelemetryParser:
         self.heartbeat_t_s = math.nan
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=STATUSTEXT_KEEP)
         self.acks: deque = deque(maxlen=64)             # COMMAND_ACKs addressed to us, for the link
+        self.mission_msgs: deque = deque(maxlen=64)     # the autopilot's mission-protocol answers addressed to us
+        self.commands_for_us: deque = deque(maxlen=16)  # COMMAND_LONG / COMMAND_INT addressed to our component
+        self.mission_current: tuple[int, int] | None = None   # MISSION_CURRENT (seq, total)
+        self.home_global: HomeGlobal | None = None      # HOME_POSITION on the globe
         self._boot = BootClockMap()
         self._last_text_id = -1
         self._have_quaternion = False
@@ -106,6 +111,11 @@ class TelemetryParser:
             return False
         st.messages += 1
         src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if mtype in ("COMMAND_LONG", "COMMAND_INT") and self._for_us(msg, broadcast_ok=False):
+            # A ground station's command for this component (DO_REPOSITION), whoever sent it: the caller answers.
+            st.commands_for_us += 1
+            self.commands_for_us.append((recv_t_s, msg))
+            return False
         if src_sys != self.target_system:
             st.foreign_system += 1
             if len(st.foreign_system_ids) < 256:
@@ -212,7 +222,27 @@ class TelemetryParser:
         home = frames.ned_to_enu(home)
         changed = not np.array_equal(home, self._home)
         self._home = _frozen(home)
+        if abs(msg.latitude) <= 90 * 10**7 and abs(msg.longitude) <= 180 * 10**7:
+            self.home_global = HomeGlobal(int(msg.latitude), int(msg.longitude), msg.altitude * 1e-3,
+                                          (float(home[0]), float(home[1]), float(home[2])))
         return changed
+
+    def _for_us(self, msg, broadcast_ok: bool = True) -> bool:
+        if self._our_ids is None:
+            return broadcast_ok
+        tsys, tcomp = getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)
+        if not broadcast_ok:
+            return (tsys, tcomp) == self._our_ids
+        return tsys in (0, self._our_ids[0]) and tcomp in (0, self._our_ids[1])
+
+    def _on_mission(self, msg, recv_t_s: float) -> bool:
+        if self._for_us(msg):
+            self.mission_msgs.append((recv_t_s, msg))
+        return False
+
+    def _on_mission_current(self, msg, recv_t_s: float) -> bool:
+        self.mission_current = (int(msg.seq), int(msg.total))
+        return False
 
     def _on_command_ack(self, msg, recv_t_s: float) -> bool:
         if self._our_ids is not None:
@@ -260,4 +290,8 @@ _HANDLERS: dict[str, Callable] = {
     "HOME_POSITION": TelemetryParser._on_home_position,
     "COMMAND_ACK": TelemetryParser._on_command_ack,
     "STATUSTEXT": TelemetryParser._on_statustext,
+    "MISSION_COUNT": TelemetryParser._on_mission,
+    "MISSION_ITEM_INT": TelemetryParser._on_mission,
+    "MISSION_ACK": TelemetryParser._on_mission,
+    "MISSION_CURRENT": TelemetryParser._on_mission_current,
 }

@@ -82,6 +82,7 @@ class LinkStats:
     nonfinite_setpoints: int = 0        # setpoints refused because a field was NaN/inf
     foreign_address: int = 0            # udpin: datagrams / messages not from the autopilot's address: dropped
     peer_locks: int = 0                 # udpin: times the link locked to an autopilot address (peer_lock.py)
+    commands_for_us: int = 0            # COMMAND_LONG / COMMAND_INT addressed to our component (a GCS's DO_REPOSITION)
 
     def as_dict(self) -> dict:
         d = {k: v for k, v in self.__dict__.items() if k != "foreign_system_ids"}
