@@ -20,16 +20,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from mavrl_deploy.depth import preprocess_depth, preprocess_depth_batch  # noqa: E402
+from mavrl_deploy.depth import camera_pose, preprocess_depth, preprocess_depth_batch  # noqa: E402
 from mavrl_deploy.frames import quat_from_euler_zyx  # noqa: E402
 from mavrl_deploy.records import D435I_848X480, TRAINING_CAMERA  # noqa: E402
-from sim_bridge.camera import (  # noqa: E402
-    DepthCamera,
-    camera_pose,
-    render_depth_m,
-    render_depth_reference_numpy,
-    render_training_batch,
-)
+from sim_bridge.camera.depth_camera import DepthCamera
+from sim_bridge.camera.reference import render_depth_reference_numpy
+from sim_bridge.camera.render import render_depth_m
+from sim_bridge.camera.training import render_training_batch
 from sim_bridge.world.generator import generate_world  # noqa: E402
 from sim_bridge.world.sdf import distance_to_obstacles  # noqa: E402
 

@@ -2,7 +2,7 @@
 
 One step of the training VecEnv (sim_bridge.env.MavrlVecEnv) for B drones on a forest map (Poisson radius
 4 m): Eq. 3 kinematics + swept collision, the level-camera render with the parametric stereo noise
-(sim_bridge.camera.render_training_batch), mavrl_deploy.depth.preprocess_depth_batch, the frozen VAE
+(sim_bridge.camera.training.render_training_batch), mavrl_deploy.depth.preprocess_depth_batch, the frozen VAE
 encoder + LSTM (mavrl_deploy.learning.encoder.FrozenEncoder), episode resets. The chosen configuration
 (bf16 channels_last encoder, the training's torch thread count and env lanes: threads that each render and
 encode a share of the batch) is timed against the baseline (fp32 NCHW encoder, one lane) and against the
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # Breakdown: each part alone on the chosen env's current states.
     from mavrl_deploy.depth import preprocess_depth_batch
-    from sim_bridge.camera import render_training_batch
+    from sim_bridge.camera.training import render_training_batch
 
     kb = chosen.batch
     world = kb.env_map[0].world

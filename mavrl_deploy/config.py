@@ -89,7 +89,7 @@ class RealsenseConfig:
 
     The chain runs in librealsense's recommended order (decimation -> depth-to-disparity -> spatial ->
     temporal -> disparity-to-depth -> hole filling). Every filter is off by default: the network was
-    trained on raw stereo depth with holes (sim_bridge/camera.py models the raw D435i, depth.py reads
+    trained on raw stereo depth with holes (sim_bridge/camera/ models the raw D435i, depth.py reads
     holes as far), and decimation, smoothing or hole filling would change that picture.
     """
 

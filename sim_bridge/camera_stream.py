@@ -342,7 +342,7 @@ class SimDepthCamera:
     """
 
     def __init__(self, camera_cfg, world, noise: str = "parametric", seed: int = 0) -> None:
-        from sim_bridge.camera import DepthCamera
+        from sim_bridge.camera.depth_camera import DepthCamera
 
         self.cfg = camera_cfg
         self.intrinsics = CameraIntrinsics.from_config(camera_cfg)

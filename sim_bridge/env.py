@@ -149,7 +149,7 @@ def render_depth_u8(world: Any, pos_enu_m: np.ndarray, yaw_enu_rad: np.ndarray, 
     noise keyed by (seed, step, b)) through the flight preprocessing."""
     from mavrl_deploy.depth import preprocess_depth_batch
     from mavrl_deploy.records import TRAINING_CAMERA
-    from sim_bridge.camera import render_training_batch
+    from sim_bridge.camera.training import render_training_batch
 
     depth_mm = render_training_batch(world, np.asarray(pos_enu_m, dtype=np.float64), np.asarray(yaw_enu_rad, dtype=np.float64),
                                      seed=int(seed), step=int(step))

@@ -17,7 +17,8 @@ from numba import njit
 
 from mavrl_deploy.frames import quat_to_matrix
 from mavrl_deploy.records import CameraIntrinsics
-from sim_bridge.camera import _mix64, _normal, render_depth_m
+from sim_bridge.camera.render import render_depth_m
+from sim_bridge.camera.rng import mix64, normal_draw
 from sim_bridge.world.model import World
 
 _OFFSET = 1 << 31   # keeps lattice indices positive for the hash
@@ -26,8 +27,8 @@ _OFFSET = 1 << 31   # keeps lattice indices positive for the hash
 @njit(cache=True)
 def _lattice(ix, iy, iz, octave):
     k = np.uint64(ix + _OFFSET) * np.uint64(0x9E3779B97F4A7C15)
-    k = _mix64(k ^ (np.uint64(iy + _OFFSET) * np.uint64(0xC2B2AE3D27D4EB4F)))
-    k = _mix64(k ^ (np.uint64(iz + _OFFSET) * np.uint64(0x165667B19E3779F9) + np.uint64(octave)))
+    k = mix64(k ^ (np.uint64(iy + _OFFSET) * np.uint64(0xC2B2AE3D27D4EB4F)))
+    k = mix64(k ^ (np.uint64(iz + _OFFSET) * np.uint64(0x165667B19E3779F9) + np.uint64(octave)))
     return float(k >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
@@ -52,7 +53,7 @@ def _ir_kernel(depth, rot, o, fx, fy, cx, cy, key, sensor_noise, out):
         yn = (v - cy) / fy
         for u in range(w):
             z = depth[v, u]
-            n = sensor_noise * _normal(key, v * w + u)
+            n = sensor_noise * normal_draw(key, v * w + u)
             if z > 0.0 and z < np.inf:
                 xn = (u - cx) / fx
                 px = o[0] + z * (rot[0, 0] * xn + rot[0, 1] * yn + rot[0, 2])
@@ -96,7 +97,7 @@ class SgmStereo:
             depth = render_depth_m(world, k, pos, q_enu_cam)
             img = np.empty(depth.shape, dtype=np.uint8)
             _ir_kernel(depth, rot, np.ascontiguousarray(pos), float(k.fx_px), float(k.fy_px), float(k.cx_px),
-                       float(k.cy_px), np.uint64(_mix64(np.uint64(key) + np.uint64(i + 1))), self.sensor_noise, img)
+                       float(k.cy_px), np.uint64(mix64(np.uint64(key) + np.uint64(i + 1))), self.sensor_noise, img)
             images.append(img)
         return images[0], images[1]
 

@@ -8,20 +8,14 @@ import numba
 import numpy as np
 import pytest
 
+from mavrl_deploy.depth import camera_pose
 from mavrl_deploy.frames import quat_from_euler_zyx, quat_from_yaw_enu, quat_to_matrix
-from mavrl_deploy.records import CameraIntrinsics
-from sim_bridge.camera import (
-    D435I_640X480,
-    D435I_848X480,
-    TRAINING_CAMERA,
-    DepthCamera,
-    StereoNoiseParams,
-    camera_pose,
-    render_depth_m,
-    render_depth_mm,
-    render_depth_reference_numpy,
-    render_training_batch,
-)
+from mavrl_deploy.records import D435I_640X480, D435I_848X480, TRAINING_CAMERA, CameraIntrinsics
+from sim_bridge.camera.depth_camera import DepthCamera
+from sim_bridge.camera.noise import StereoNoiseParams
+from sim_bridge.camera.reference import render_depth_reference_numpy
+from sim_bridge.camera.render import render_depth_m, render_depth_mm
+from sim_bridge.camera.training import render_training_batch
 from sim_bridge.world.generator import generate_world
 from sim_bridge.world.model import World
 from sim_bridge.world.sdf import distance_to_obstacles

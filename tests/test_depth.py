@@ -22,7 +22,8 @@ from mavrl_deploy.depth import (
 )
 from mavrl_deploy.frames import quat_from_euler_zyx, quat_from_yaw_enu, quat_to_matrix
 from mavrl_deploy.records import D435I_640X480, D435I_848X480, TRAINING_CAMERA, CameraIntrinsics
-from sim_bridge.camera import render_depth_mm, render_training_batch
+from sim_bridge.camera.render import render_depth_mm
+from sim_bridge.camera.training import render_training_batch
 from sim_bridge.world.generator import generate_world
 from sim_bridge.world.sdf import distance_to_obstacles
 

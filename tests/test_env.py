@@ -156,7 +156,7 @@ def _lane_env(vae, memory, world, cfg, lanes: int, noise: str):
     from mavrl_deploy.depth import preprocess_depth_batch
     from mavrl_deploy.learning.encoder import FrozenEncoder
     from mavrl_deploy.records import TRAINING_CAMERA
-    from sim_bridge.camera import render_training_batch
+    from sim_bridge.camera.training import render_training_batch
 
     def render(world, pos, yaw, seed=0, step=0):
         return preprocess_depth_batch(render_training_batch(world, pos, yaw, noise=noise, seed=seed, step=step),

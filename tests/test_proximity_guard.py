@@ -21,7 +21,7 @@ from mavrl_deploy.proximity_guard import (
     stopping_distance_m,
 )
 from mavrl_deploy.records import CameraIntrinsics
-from sim_bridge.camera import DepthCamera
+from sim_bridge.camera.depth_camera import DepthCamera
 from sim_bridge.world.model import World
 
 K = CameraIntrinsics(212, 120, 106.0, 106.0, 106.0, 60.0)

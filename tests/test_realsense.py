@@ -15,7 +15,7 @@ rs = pytest.importorskip("pyrealsense2", reason="pyrealsense2 (and its libusb-1.
 
 from mavrl_deploy.clock import MonotonicClock  # noqa: E402
 from mavrl_deploy.config import CameraConfig, RealsenseConfig  # noqa: E402
-from mavrl_deploy.depth import preprocess_depth  # noqa: E402
+from mavrl_deploy.depth import camera_pose, preprocess_depth  # noqa: E402
 from mavrl_deploy.frames import quat_from_yaw_enu  # noqa: E402
 from mavrl_deploy.records import CameraIntrinsics  # noqa: E402
 from mavrl_deploy.sensors.realsense import (  # noqa: E402
@@ -27,7 +27,7 @@ from mavrl_deploy.sensors.realsense import (  # noqa: E402
     build_filter_chain,
     read_device_calibration,
 )
-from sim_bridge.camera import DepthCamera, camera_pose  # noqa: E402
+from sim_bridge.camera.depth_camera import DepthCamera  # noqa: E402
 from sim_bridge.world.generator import generate_world  # noqa: E402
 
 W, H, FPS = 848, 480, 30

@@ -105,7 +105,7 @@ def test_a_live_unix_socket_is_not_stolen(tmp_path):
 
 
 def test_lockstep_camera_frames_at_30_hz_match_a_direct_render(tmp_path):
-    from sim_bridge.camera import DepthCamera
+    from sim_bridge.camera.depth_camera import DepthCamera
     from sim_bridge.lockstep import LockstepSim
 
     cfg = load_sim_config()
