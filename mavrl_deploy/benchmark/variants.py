@@ -165,8 +165,8 @@ def finetune_ppo(run_dir: Path, variant: str, model_torch: Path, source_run: Pat
     from mavrl_deploy.learning.encoder import FrozenEncoder
     from mavrl_deploy.learning.ppo_stage import MapSchedule, StageCallback
     from mavrl_deploy.learning.runio import LOG, mark_done, plot_curves, write_json
+    from mavrl_deploy.learning.stages import load_trained_memory
     from mavrl_deploy.learning.train_config import from_dict
-    from mavrl_deploy.learning.train_memory import load_trained_memory
     from sim_bridge.env import MavrlVecEnv
 
     if variant not in VARIANTS:

@@ -19,8 +19,8 @@ import torch
 from stable_baselines3 import PPO
 
 from mavrl_deploy.learning import maps
-from mavrl_deploy.learning.ppo_stage import STAGE_DIRS, _stage_modules, make_vec_env
 from mavrl_deploy.learning.runio import LOG, mark_done
+from mavrl_deploy.learning.stages import PPO_DIRS, make_vec_env, stage_modules
 from mavrl_deploy.learning.train_config import TrainConfig
 from sim_bridge.env import EnvConfig
 
@@ -38,12 +38,12 @@ def run_collect(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> dict[s
     if sequence_files(run_dir) and not resume:
         raise FileExistsError(f"{out}: collected files exist; pass --resume to continue or use another --run-dir")
     out.mkdir(parents=True, exist_ok=True)
-    policy_zip = run_dir / STAGE_DIRS["ppo_free"] / "ppo.zip"
+    policy_zip = run_dir / PPO_DIRS["ppo_free"] / "ppo.zip"
     if not policy_zip.is_file():
         raise FileNotFoundError(f"{policy_zip}: missing; run stage 1 (`mavrl train ppo-free`) first")
     torch.set_num_threads(cfg.torch_threads)
     env_cfg = EnvConfig()
-    vae, memory = _stage_modules(run_dir, "ppo_free", cfg)  # the same seeded random networks stage 1 saw
+    vae, memory = stage_modules(run_dir, "ppo_free", cfg)  # the same seeded random networks stage 1 saw
     rng = np.random.default_rng([cfg.seed, 2])
     radii = rng.uniform(*cc.radius_m, cc.n_files)
     base = maps.COLLECT_SEED_BASE + 50_000 * cfg.seed

@@ -125,9 +125,7 @@ def collect_round(env: Any, actor: DeterministicActor, expert: Expert, beta: flo
 
 def run_imitation(run_dir: Path, cfg: TrainConfig, resume: bool = True) -> dict[str, Any]:
     """All rounds of ImitationConfig (those done are skipped on resume); returns the stage summary."""
-    from mavrl_deploy.learning.ppo_stage import make_vec_env
-    from mavrl_deploy.learning.train_memory import load_trained_memory
-    from mavrl_deploy.learning.train_vae import load_trained_vae
+    from mavrl_deploy.learning.stages import load_trained_memory, load_trained_vae, make_vec_env
 
     ic = cfg.imitation
     stage_dir = run_dir / STAGE_DIR

@@ -29,23 +29,13 @@ from tqdm import tqdm
 from mavrl_deploy.learning import maps
 from mavrl_deploy.learning.actor_critic import MavrlActorCriticPolicy
 from mavrl_deploy.learning.checkpoint import save_checkpoint
-from mavrl_deploy.learning.encoder import FrozenEncoder
-from mavrl_deploy.learning.memory import MemoryLSTM
 from mavrl_deploy.learning.runio import LOG, append_csv, mark_done, plot_curves, read_json, write_json
+from mavrl_deploy.learning.stages import PPO_DIRS, make_vec_env, stage_modules
 from mavrl_deploy.learning.train_config import PPOConfig, TrainConfig, to_dict
-from mavrl_deploy.learning.vae import VAE
-from sim_bridge.env import EnvConfig, KinematicBatch, MapInfo, MavrlVecEnv
+from sim_bridge.env import EnvConfig, MapInfo, MavrlVecEnv
 
-STAGE_DIRS = {"ppo_free": "stage1_ppo_free", "ppo": "stage5_ppo"}
 CURVE_KEYS = ["ep_return_mean", "success_rate", "collision_rate", "timeout_rate", "speed_mean_m_s", "radius_m",
               "env_steps_per_s"]
-
-
-def make_vec_env(vae: VAE, memory: MemoryLSTM, first_map: MapInfo, n_envs: int, seed: int,
-                 env_cfg: EnvConfig | None = None, precision: str = "fp32", lanes: int = 1) -> MavrlVecEnv:
-    """The training VecEnv: KinematicBatch (numpy) + FrozenEncoder (torch), observation [z_t, x_t]."""
-    batch = KinematicBatch(n_envs, first_map, env_cfg or EnvConfig(), seed=seed)
-    return MavrlVecEnv(batch, FrozenEncoder(vae, memory, n_envs, precision=precision), lanes=lanes)
 
 
 def linear_schedule(lr: float):
@@ -178,33 +168,17 @@ def warm_start_from_imitation(policy: MavrlActorCriticPolicy, run_dir: Path) -> 
     policy.action_net.load_state_dict(actor.action_net.state_dict())
 
 
-def _stage_modules(run_dir: Path, stage: str, cfg: TrainConfig) -> tuple[VAE, MemoryLSTM]:
-    mc = cfg.memory
-    if stage == "ppo_free":
-        # Random frozen VAE and LSTM (paper stage 1), seeded so collection (stage 2) sees the same ones.
-        gen = torch.random.get_rng_state()
-        torch.manual_seed(cfg.seed + 17)
-        vae = VAE()
-        memory = MemoryLSTM(state_dim=mc.state_dim, recon_terms=mc.recon_terms, horizon_steps=mc.horizon_steps)
-        torch.random.set_rng_state(gen)
-        return vae, memory
-    from mavrl_deploy.learning.train_memory import load_trained_memory
-    from mavrl_deploy.learning.train_vae import load_trained_vae
-
-    return load_trained_vae(run_dir), load_trained_memory(run_dir)
-
-
 def run_ppo_stage(run_dir: Path, cfg: TrainConfig, stage: str, resume: bool = False) -> dict[str, Any]:
     """Train stage 1 ("ppo_free") or stage 5 ("ppo") up to its total_steps; returns the stage summary."""
     pc: PPOConfig = cfg.ppo_free if stage == "ppo_free" else cfg.ppo
-    stage_dir = run_dir / STAGE_DIRS[stage]
+    stage_dir = run_dir / PPO_DIRS[stage]
     zip_path = stage_dir / "ppo.zip"
     if zip_path.exists() and not resume:
         raise FileExistsError(f"{zip_path}: a {stage} run exists; pass --resume to continue it or use another --run-dir")
     stage_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.torch_threads)
     env_cfg = EnvConfig(v_max_m_s=pc.v_max_m_s)
-    vae, memory = _stage_modules(run_dir, stage, cfg)
+    vae, memory = stage_modules(run_dir, stage, cfg)
     schedule = MapSchedule(stage, pc, cfg.seed, env_cfg)
     steps_per_iter = pc.n_envs * pc.n_steps
     lr = linear_schedule(pc.learning_rate)

@@ -20,29 +20,15 @@ import torch.nn.functional as F
 from mavrl_deploy.learning.collect import load_sequences, sequence_files
 from mavrl_deploy.learning.memory import MemoryLSTM
 from mavrl_deploy.learning.runio import LOG, append_csv, mark_done, plot_curves, write_json
+from mavrl_deploy.learning.stages import MEMORY_DIR, VAE_DIR, load_trained_memory, load_trained_vae
 from mavrl_deploy.learning.train_config import MemoryConfig, TrainConfig
-from mavrl_deploy.learning.train_vae import STAGE_DIR as VAE_DIR
-from mavrl_deploy.learning.train_vae import load_trained_vae, split_files
+from mavrl_deploy.learning.train_vae import split_files
 from mavrl_deploy.learning.vae import VAE
 
-STAGE_DIR = "stage4_memory"
 TERM_NAMES = ("past", "current", "future")
 # The frozen decoder's forward + backward in the training loss runs under bf16 autocast: 1.8x less CPU on this
 # machine (AMX), gradients within ~1% of fp32; the loss, the LSTM, the head and the evaluation stay fp32.
 TRAIN_DECODER_AUTOCAST = torch.bfloat16
-
-
-def load_trained_memory(run_dir: Path) -> MemoryLSTM:
-    path = run_dir / STAGE_DIR / "memory.pt"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing; run stage 4 (`mavrl train memory`) first")
-    cfg_path = run_dir / STAGE_DIR / "memory_config.json"
-    import json
-
-    mc = json.loads(cfg_path.read_text())
-    mem = MemoryLSTM(state_dim=mc["state_dim"], recon_terms=tuple(mc["recon_terms"]), horizon_steps=mc["horizon_steps"])
-    mem.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
-    return mem.eval()
 
 
 def encode_all(vae: VAE, images: np.ndarray, batch: int = 128) -> np.ndarray:
@@ -160,7 +146,7 @@ def format_table2(table: dict[str, tuple[float, float]], horizon: int) -> list[s
 
 def run_train_memory(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     mc = cfg.memory
-    out = run_dir / STAGE_DIR
+    out = run_dir / MEMORY_DIR
     state_path = out / "train_state.pt"
     if state_path.exists() and not resume:
         raise FileExistsError(f"{state_path}: an LSTM run exists; pass --resume to continue or use another --run-dir")

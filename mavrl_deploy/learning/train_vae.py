@@ -17,10 +17,9 @@ import torch
 
 from mavrl_deploy.learning.collect import load_sequences, sequence_files
 from mavrl_deploy.learning.runio import LOG, append_csv, mark_done, plot_curves
+from mavrl_deploy.learning.stages import VAE_DIR
 from mavrl_deploy.learning.train_config import TrainConfig
 from mavrl_deploy.learning.vae import VAE, vae_loss
-
-STAGE_DIR = "stage3_vae"
 
 
 def split_files(files: list[Path], val_fraction: float) -> tuple[list[Path], list[Path]]:
@@ -29,15 +28,6 @@ def split_files(files: list[Path], val_fraction: float) -> tuple[list[Path], lis
         raise ValueError(f"need at least 2 collected files for a held-out split, found {len(files)}")
     n_val = min(len(files) - 1, max(1, int(np.ceil(val_fraction * len(files)))))
     return files[:-n_val], files[-n_val:]
-
-
-def load_trained_vae(run_dir: Path) -> VAE:
-    path = run_dir / STAGE_DIR / "vae.pt"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing; run stage 3 (`mavrl train vae`) first")
-    vae = VAE()
-    vae.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
-    return vae.eval()
 
 
 def _batch(images: np.ndarray, idx: np.ndarray, flip: np.ndarray | None) -> torch.Tensor:
@@ -70,7 +60,7 @@ def evaluate_vae(vae: VAE, images: np.ndarray, batch: int = 64) -> dict[str, flo
 
 def run_train_vae(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     vc = cfg.vae
-    out = run_dir / STAGE_DIR
+    out = run_dir / VAE_DIR
     state_path = out / "train_state.pt"
     if state_path.exists() and not resume:
         raise FileExistsError(f"{state_path}: a VAE run exists; pass --resume to continue or use another --run-dir")
