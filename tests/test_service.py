@@ -2,6 +2,7 @@
 and `mavrl service install|uninstall --root DIR` stages the unit, /etc/mavrl/drone.toml and mavrl.env, printing
 (not running) the system commands."""
 
+import os
 import re
 import shutil
 import stat
@@ -191,3 +192,105 @@ def test_force_with_the_installed_file_as_config_keeps_it(tmp_path, capsys):
     assert main(["service", "install", "--root", str(root), "--force", "--config", str(installed)]) == 0
     assert "it is the --config given" in capsys.readouterr().out
     assert installed.read_bytes() == before
+
+
+# The unit's SystemCallFilter= as systemd applies it: an allow-list, EPERM for the rest (SystemCallErrorNumber=).
+_SECCOMP_EXEC = r"""
+import ctypes, os, sys
+lib = ctypes.CDLL("libseccomp.so.2", use_errno=True)
+lib.seccomp_init.restype = ctypes.c_void_p
+lib.seccomp_init.argtypes = [ctypes.c_uint32]
+lib.seccomp_syscall_resolve_name.argtypes = [ctypes.c_char_p]
+lib.seccomp_rule_add.argtypes = [ctypes.c_void_p, ctypes.c_uint32, ctypes.c_int, ctypes.c_uint]
+lib.seccomp_load.argtypes = [ctypes.c_void_p]
+ctx = lib.seccomp_init(0x00050000 | 1)                  # SCMP_ACT_ERRNO(EPERM)
+for name in open(sys.argv[1]).read().split():
+    nr = lib.seccomp_syscall_resolve_name(name.encode())
+    if nr >= 0:
+        lib.seccomp_rule_add(ctx, 0x7fff0000, nr, 0)    # SCMP_ACT_ALLOW
+if lib.seccomp_load(ctx) != 0:
+    sys.exit("seccomp_load failed")
+os.umask(int(sys.argv[2], 8))
+os.execv(sys.argv[3], sys.argv[3:])
+"""
+
+
+def _unit_syscall_allow_list(unit_text: str) -> set[str]:
+    """The system calls the unit's SystemCallFilter= lines allow, with systemd-analyze's own group tables."""
+    table = subprocess.run([SYSTEMD_ANALYZE, "syscall-filter", "--no-pager"], capture_output=True, text=True,
+                           timeout=60).stdout
+    groups: dict[str, list[str]] = {}
+    current = None
+    for line in table.splitlines():
+        if line.startswith("@"):
+            current = line.strip()
+            groups[current] = []
+        elif current and line.strip() and not line.strip().startswith("#"):
+            groups[current].append(line.strip())
+
+    def expand(names) -> set[str]:
+        out: set[str] = set()
+        for n in names:
+            out |= expand(groups.get(n, ())) if n.startswith("@") else {n}
+        return out
+
+    allowed: set[str] = set()
+    for line in unit_text.splitlines():
+        if line.startswith("SystemCallFilter="):
+            value = line.split("=", 1)[1]
+            if value.startswith("~"):
+                allowed -= expand(value[1:].split())
+            else:
+                allowed |= expand(value.split())
+    return allowed
+
+
+@needs_analyze
+@pytest.mark.slow
+def test_the_daemon_flies_under_the_units_syscall_filter_without_capabilities(tmp_path):
+    """No systemd runs as PID 1 here, so the unit's process sandbox is rebuilt from its own lines: its syscall
+    allow-list (libseccomp, EPERM for the rest), its UMask=, and an empty capability bounding set (setpriv). The
+    daemon's loop (`mavrl dry-run --lockstep`: MAVLink over UDP, camera, ONNX Runtime, numba, the compiled MPC
+    loaded with ctypes, the MCAP writer) takes off and lands under it. The filter is real: chroot() answers EPERM
+    under it and ENOENT without it."""
+    import ctypes.util
+
+    if shutil.which("setpriv") is None or ctypes.util.find_library("seccomp") is None:
+        pytest.skip("needs setpriv (util-linux) and libseccomp to rebuild the unit's sandbox")
+    unit = template_path().read_text()
+    allow = tmp_path / "allow.txt"
+    allow.write_text("\n".join(sorted(_unit_syscall_allow_list(unit))))
+    umask = re.search(r"^UMask=(\d+)$", unit, re.M).group(1)
+    loader = tmp_path / "seccomp_exec.py"
+    loader.write_text(_SECCOMP_EXEC)
+    sandbox = ["setpriv", "--bounding-set=-all", "--inh-caps=-all", "--ambient-caps=-all", sys.executable, str(loader),
+               str(allow), umask, sys.executable]
+    probe = "import os\ntry:\n    os.chroot('/nonexistent')\nexcept OSError as e:\n    print(e.errno)"
+    import errno
+
+    assert subprocess.run(sandbox + ["-c", probe], capture_output=True, text=True).stdout.strip() == str(errno.EPERM)
+    assert subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True).stdout.strip() == str(errno.ENOENT)
+
+    from sim_bridge.world.generator import generate_world
+
+    world = tmp_path / "empty.json"
+    generate_world(1, obstacle_free=True).save(world)
+    cache = tmp_path / "cache"
+    cache.mkdir(mode=0o700)
+    env = {**os.environ, "XDG_CACHE_HOME": str(cache), "NUMBA_CACHE_DIR": str(cache / "numba"),
+           "PYTHONPATH": str(template_path().parent.parent)}
+    out = tmp_path / "run"
+    res = subprocess.run(sandbox + ["-m", "mavrl_deploy.cli", "dry-run", "--lockstep", "--world", str(world),
+                                    "--goal", "4", "0", "2.5", "--max-flight-s", "12", "--out", str(out)],
+                         capture_output=True, text=True, env=env, timeout=900)
+    printed = res.stdout + res.stderr
+    assert "Traceback" not in printed and "Operation not permitted" not in printed, printed[-3000:]
+    from mavrl_deploy.flightlog.reader import FlightLogReader
+
+    with FlightLogReader(out / "flight.mcap") as reader:
+        codes = [e["code"] for e in reader.events()]
+        complete = reader.summary().complete
+    assert "takeoff_done" in codes and complete, (codes, printed[-3000:])
+    assert "final phase done" in printed, printed[-3000:]
+    assert list((cache / "mavrl" / "mpc").glob("mavrl_mpc_*.so")), "the MPC was compiled and loaded in the sandbox"
+    assert stat.S_IMODE((out / "flight.mcap").stat().st_mode) & 0o007 == 0      # UMask=0027: not world-readable
