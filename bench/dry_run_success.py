@@ -15,7 +15,9 @@ Figures (one name=value line each, also in bench/results/dry_run_success.json):
   tick_ms_p50= / tick_ms_p99= (the loop's whole tick: telemetry, supervisor, policy step, MPC and send, every
   tick of the avoid phases, read back from the MCAP logs; the policy step is the LSTM and actor on the newest
   frame's code, the VAE encoder having run on the frame's arrival in the depth worker, see flight.py),
-  mpc_fallbacks=, overruns=, host_steal_pct= (the share of CPU time the VM's host took from it during the
+  mpc_fallbacks=, overruns=, motor_saturation_pct= (median over the maps of the share of airborne sim physics steps
+  with a motor pinned at 0 or full thrust: the airframe asked for more torque or thrust than it has),
+  host_steal_pct= (the share of CPU time the VM's host took from it during the
   flights, /proc/stat: wall-clock tick times include those stalls, tick_cpu_ms_p99 does not).
 
 A dry run is real time (take-off, ~30 m at the policy's speed, landing): about 45 s a map, so the default
@@ -185,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
         "loop_starved_events": int(sum(sum(": loop_starved:" in e for e in r["events"]) for r in runs)),
         "mpc_fallbacks": int(sum(r["mpc_fallbacks"] for r in runs)),
         "overruns": int(sum(r["overruns"] for r in runs)),
+        # share of airborne physics steps with a motor pinned at 0 or full thrust, median over the maps
+        "motor_saturation_pct": float(np.nanmedian([r["motor_saturation_pct"] for r in runs])),
     }
     for name, value in figures.items():
         print(f"{name}={value:.3f}" if isinstance(value, float) else f"{name}={value}")

@@ -54,6 +54,12 @@ class AirframeConfig:
                                                         "linear drag per unit mass, body x,y,z", length=3)
     inertia_kg_m2: tuple[float, float, float] = spec((0.004, 0.004, 0.007), 1e-5, 10.0,
                                                      "principal inertia, body x,y,z", length=3)
+    arm_length_m: float = spec(0.11, 0.02, 2.0, "centre-to-motor distance of the X layout (roll/pitch moment arm "
+                               "is arm * sin 45 deg); with thrust and inertia it sets the torque authority")
+    yaw_moment_per_thrust_m: float = spec(0.016, 0.001, 0.2, "propeller reaction torque per newton of thrust "
+                                          "(k_torque / k_thrust; PX4 CA_ROTORn_KM)")
+    max_angular_accel_rad_s2: float = spec(0.0, 0.0, 10000.0, "measured roll/pitch angular acceleration the motors "
+                                           "give at hover; 0 = from thrust, arm_length_m and inertia")
     max_rate_rad_s: float = spec(4.0, 0.1, 20.0, "roll/pitch body-rate limit")
     max_yaw_rate_rad_s: float = spec(2.0, 0.1, 10.0, "yaw body-rate limit")
     max_tilt_deg: float = spec(40.0, 5.0, 80.0, "tilt limit from vertical")

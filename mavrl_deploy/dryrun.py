@@ -17,6 +17,7 @@ import json
 import math
 import os
 import random
+import re
 import shutil
 import signal
 import socket
@@ -143,6 +144,7 @@ class DryRunSummary:
     mpc_fallbacks: int
     policy_failures: int
     events: tuple[str, ...]
+    motor_saturation_pct: float = math.nan    # airborne physics steps with a motor pinned at 0 or full (the sim's)
 
     def lines(self) -> list[str]:
         g = self.goal_enu_m
@@ -155,14 +157,22 @@ class DryRunSummary:
             f"loop: tick p50 {self.tick_ms_p50:.2f} ms, p99 {self.tick_ms_p99:.2f} ms (avoid phase p99 "
             f"{self.avoid_tick_ms_p99:.2f} ms, CPU p99 {self.avoid_tick_cpu_ms_p99:.2f} ms), overruns {self.overruns} "
             f"(worst {self.overrun_ms_max:.1f} ms), "
-            f"MPC fallbacks {self.mpc_fallbacks}, policy failures {self.policy_failures}",
+            f"MPC fallbacks {self.mpc_fallbacks}, policy failures {self.policy_failures}, motor saturation "
+            f"{self.motor_saturation_pct:.1f} % of airborne time",
         ]
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
 
 
-def summarize(result: FlightResult, world, goal_enu_m, radius_m: float, crashed: bool = False) -> DryRunSummary:
+def sim_log_motor_saturation_pct(text: str) -> float:
+    """The motor-saturation share `mavrl sim` prints when it stops (nan if it never said)."""
+    m = re.search(r"motor saturation ([0-9.]+) %", text)
+    return float(m.group(1)) if m else math.nan
+
+
+def summarize(result: FlightResult, world, goal_enu_m, radius_m: float, crashed: bool = False,
+              motor_saturation_pct: float = math.nan) -> DryRunSummary:
     """Outcome and figures of one flight (AvoidBench success: within the goal tolerance with no collision)."""
     from sim_bridge.world.sdf import distance_to_obstacles
 
@@ -206,7 +216,8 @@ def summarize(result: FlightResult, world, goal_enu_m, radius_m: float, crashed:
         tick_ms_p50=st["tick_ms_p50"], tick_ms_p99=st["tick_ms_p99"], avoid_tick_ms_p99=st["avoid_tick_ms_p99"],
         avoid_tick_cpu_ms_p99=st.get("avoid_tick_cpu_ms_p99", math.nan),
         overruns=st["overruns"], overrun_ms_max=st["overrun_ms_max"], mpc_fallbacks=st["mpc_fallbacks"],
-        policy_failures=st["policy_failures"], events=tuple(str(e) for e in result.events))
+        policy_failures=st["policy_failures"], events=tuple(str(e) for e in result.events),
+        motor_saturation_pct=float(motor_saturation_pct))
 
 
 def plot_trajectory(world, result: FlightResult, goal_enu_m, path: str | Path, title: str = "") -> None:
@@ -435,8 +446,9 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
     finally:
         _stop(proc)
         shutil.rmtree(sock_dir, ignore_errors=True)
-    crashed = "Crash detected" in sim_log.read_text(errors="replace")
-    summary = summarize(result, world, goal, cfg.airframe.radius_m, crashed=crashed)
+    sim_text = sim_log.read_text(errors="replace")
+    summary = summarize(result, world, goal, cfg.airframe.radius_m, crashed="Crash detected" in sim_text,
+                        motor_saturation_pct=sim_log_motor_saturation_pct(sim_text))
     plot_path = out / "trajectory.png"
     plot_trajectory(world, result, goal, plot_path,
                     title=f"dry run, world seed {world.seed} (Poisson r = {world.poisson_radius_m:.1f} m): {summary.outcome}")
@@ -473,7 +485,8 @@ def dry_run_lockstep(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m
     world.save(out / "world.json")
     f = fly_lockstep(cfg, world, goal, policy, mpc, out / "flight.mcap",
                      max_sim_s=max_flight_s or cfg.flight.mission_timeout_s + 60.0, log_kind="dry-run-lockstep")
-    summary = summarize(f.result, world, goal, cfg.airframe.radius_m, crashed=f.sim.crash is not None)
+    summary = summarize(f.result, world, goal, cfg.airframe.radius_m, crashed=f.sim.crash is not None,
+                        motor_saturation_pct=100.0 * f.sim.autopilot.quad.motor_stats.saturated_fraction)
     plot_path, summary_path = out / "trajectory.png", out / "summary.json"
     plot_trajectory(world, f.result, goal, plot_path,
                     title=f"{title}, world seed {world.seed} (Poisson r = {world.poisson_radius_m:.1f} m): {summary.outcome}")

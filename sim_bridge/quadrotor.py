@@ -9,11 +9,16 @@ exponential for the attitude:
 - thrust: normalised u -> newtons through the quadratic through (0, 0), (hover_thrust, weight) and
   (1, thrust_to_weight * weight): PX4's MPC_THR_HOVER maps to weight, full stick to T/W (see
   `thrust_curve_coeffs`); the equivalent PX4 THR_MDL_FAC is `implied_thrust_curve_quadratic`;
-- motors: first-order lag (time constant `motor_time_constant_s`) on collective thrust and body torques;
 - rate loop: PID on the body-rate error in angular-acceleration units (like PX4's mc_rate_control with
-  MC_*RATE_P/I/D, integrator frozen on the ground, D on the measurement), torques saturated by what four
-  motors on `ARM_LENGTH_M` arms can give, rate setpoints clipped to max_rate_rad_s / max_yaw_rate_rad_s
+  MC_*RATE_P/I/D, integrator frozen on the ground and while the allocation saturates, D on the measurement),
+  times the inertia = the torque it asks for; rate setpoints clipped to max_rate_rad_s / max_yaw_rate_rad_s
   (PX4 MC_ROLLRATE_MAX, MC_YAWRATE_MAX);
+- mixer: four motors of an X quad at `arm_length_m` (yaw from the propellers' reaction torque,
+  `yaw_moment_per_thrust_m`), each 0..T_max/4, allocated the way PX4's control allocator does with airmode
+  off (ControlAllocationSequentialDesaturation): when a motor would leave its range the collective thrust is
+  only ever lowered, then roll and pitch are cut, and yaw goes last. A rate demand beyond the torque
+  authority therefore costs thrust (the vehicle sinks) and tracking; `motor_stats` counts how often;
+- motors: first-order lag (time constant `motor_time_constant_s`) on each motor's thrust;
 - translation: gravity, thrust along body +z, linear drag per unit mass in body axes (`drag_coeff_per_s`),
   and a seeded Gauss-Markov gust (`gust_std_m_s2`) so runs are deterministic for a seed but not noise-free;
 - ground (z = 0 ENU): sitting or landing gently is contact (no crash); touching it faster than
@@ -31,16 +36,13 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from mavrl_deploy.airframe_limits import moment_arm_m
 from mavrl_deploy.config import AirframeConfig
 from mavrl_deploy.frames import quat_from_yaw_enu, quat_to_matrix, rates_frd_to_flu
 from mavrl_deploy.records import RateThrustCommand
 from mavrl_deploy.thrust_curve import thrust_curve_coeffs
 
 GRAVITY_M_S2 = 9.80665
-# A 5-inch quad has ~220 mm motor-to-motor diagonals: arms of ~0.11 m (X layout).
-ARM_LENGTH_M = 0.11
-# Reaction torque per newton of differential thrust (k_torque / k_thrust of 5-inch props: ~0.01-0.02 m).
-YAW_TORQUE_PER_THRUST_M = 0.016
 # Rate PID gains in angular-acceleration units (rad/s^2 per rad/s, per rad, per rad/s^2). With the 30 ms
 # motor lag, P = 20 gives a rate loop of ~26 rad/s natural frequency and ~0.65 damping, about what a tuned
 # PX4 5-inch rate loop achieves; yaw is softer, as on PX4 (MC_YAWRATE_P is about half of MC_ROLLRATE_P).
@@ -55,10 +57,20 @@ GROUND_CRASH_TILT_DEG = 60.0
 # Gust model: first-order Gauss-Markov acceleration disturbance (light breeze around a small quad).
 GUST_TIME_CONSTANT_S = 1.0
 
-# Layout of the packed state vector used by the compiled integrator.
-_POS, _VEL, _Q, _W, _THRUST, _TAU, _INT, _GUST, _ACC = 0, 3, 6, 10, 13, 14, 17, 20, 23
+# Layout of the packed state vector used by the compiled integrator: _MOTORS holds the four motor thrusts (N);
+# the counters behind `motor_stats` follow the time.
+_POS, _VEL, _Q, _W, _MOTORS, _INT, _GUST, _ACC = 0, 3, 6, 10, 13, 17, 20, 23
 _ON_GROUND, _T = 26, 27
-_STATE_LEN = 28
+_AIR_STEPS, _SAT_STEPS, _THRUST_CMD_SUM, _THRUST_ALLOC_SUM, _PREV_SAT = 28, 29, 30, 31, 32
+_STATE_LEN = 33
+
+# X layout, PX4's quad-x numbering (1 front right, 2 rear left, 3 front left, 4 rear right), body FLU: each motor's
+# share of the roll torque (y position sign), the pitch torque (-x position sign) and the yaw reaction torque
+# (propeller spin). The rows are orthogonal, so the mixer is their transpose / 4.
+_ROLL_MIX = np.array([-1.0, 1.0, 1.0, -1.0])
+_PITCH_MIX = np.array([-1.0, 1.0, -1.0, 1.0])
+_YAW_MIX = np.array([1.0, 1.0, -1.0, -1.0])
+_THRUST_DOWN = np.array([-1.0, -1.0, -1.0, -1.0])
 
 
 @dataclass(frozen=True)
@@ -79,6 +91,19 @@ class QuadState:
         """What an accelerometer measures, in body FLU (about (0, 0, +9.81) at rest)."""
         rot = quat_to_matrix(self.q_enu_flu)
         return rot.T @ (self.accel_enu_m_s2 + np.array([0.0, 0.0, GRAVITY_M_S2]))
+
+
+@dataclass(frozen=True)
+class MotorStats:
+    """How often the airborne vehicle asked its motors for more than they give (PX4's allocator saturation)."""
+
+    airborne_s: float
+    saturated_fraction: float      # share of airborne physics steps with a motor pinned at 0 or full thrust
+    thrust_delivered_ratio: float  # collective thrust the allocation kept / collective thrust commanded
+
+    def describe(self) -> str:
+        return (f"motor saturation {100.0 * self.saturated_fraction:.1f} % of {self.airborne_s:.1f} s airborne, "
+                f"thrust delivered {100.0 * self.thrust_delivered_ratio:.1f} % of commanded")
 
 
 @dataclass(frozen=True)
@@ -127,12 +152,74 @@ def newton_to_thrust_norm(airframe: AirframeConfig, f_n: float | np.ndarray) -> 
 
 
 @njit(cache=True)
-def _integrate(x, cmd_w, thrust_cmd_n, prm, n_steps, dt, gust_noise, out_pos, out_speed):
+def _desat_gain(sp, vec, f_min, f_max):
+    """PX4 ControlAllocationSequentialDesaturation::computeDesaturationGain over the four motors."""
+    k_min, k_max = 0.0, 0.0
+    for i in range(4):
+        v = vec[i]
+        if abs(v) < 1e-9:
+            continue
+        if sp[i] < f_min:
+            k = (f_min - sp[i]) / v
+            k_min, k_max = min(k_min, k), max(k_max, k)
+        if sp[i] > f_max:
+            k = (f_max - sp[i]) / v
+            k_min, k_max = min(k_min, k), max(k_max, k)
+    return k_min + k_max
+
+
+@njit(cache=True)
+def _desaturate(sp, vec, f_min, f_max, increase_only):
+    """PX4 desaturateActuators: shift the motor setpoints along vec to bring them inside [f_min, f_max], then half
+    the remaining shift again (balancing a setpoint saturated on both sides)."""
+    gain = _desat_gain(sp, vec, f_min, f_max)
+    if increase_only and gain < 0.0:
+        return
+    for i in range(4):
+        sp[i] += gain * vec[i]
+    gain = 0.5 * _desat_gain(sp, vec, f_min, f_max)
+    if increase_only and gain < 0.0:
+        return
+    for i in range(4):
+        sp[i] += gain * vec[i]
+
+
+@njit(cache=True)
+def _allocate(sp, t_n, tx, ty, tz, arm, k_yaw, f_max):
+    """Collective thrust and body torques (FLU, N m) -> four motor thrusts (N) in sp, the way PX4's allocator does
+    with airmode off: roll/pitch first (thrust may only go down to unsaturate, then roll and pitch are cut),
+    yaw last with 15 % headroom above full thrust, then thrust down again. Returns True if a motor ends pinned
+    at 0 or f_max (a saturated allocation: the torque or thrust asked for is not what the motors give)."""
+    vr = _ROLL_MIX
+    vp = _PITCH_MIX
+    vy = _YAW_MIX
+    for i in range(4):
+        sp[i] = 0.25 * t_n + vr[i] * tx / (4.0 * arm) + vp[i] * ty / (4.0 * arm)
+    _desaturate(sp, _THRUST_DOWN, 0.0, f_max, True)
+    _desaturate(sp, vr, 0.0, f_max, False)
+    _desaturate(sp, vp, 0.0, f_max, False)
+    for i in range(4):
+        sp[i] += vy[i] * tz / (4.0 * k_yaw)
+    _desaturate(sp, vy, 0.0, 1.15 * f_max, False)
+    _desaturate(sp, _THRUST_DOWN, 0.0, f_max, True)
+    saturated = False
+    for i in range(4):
+        if sp[i] <= 1e-6 * f_max:
+            sp[i] = 0.0
+            saturated = True
+        elif sp[i] >= (1.0 - 1e-6) * f_max:
+            sp[i] = f_max
+            saturated = True
+    return saturated
+
+
+@njit(cache=True)
+def _integrate(x, cmd_w, thrust_cmd_n, prm, n_steps, dt, gust_noise, out_pos, out_speed, sp):
     """Integrate n_steps physics steps in place on state x; returns the index of a ground crash or -1."""
     mass, t_max, tau_m = prm[0], prm[1], prm[2]
     jx, jy, jz = prm[3], prm[4], prm[5]
     dx, dy, dz = prm[6], prm[7], prm[8]
-    tau_max_xy, tau_max_z = prm[9], prm[10]
+    arm, k_yaw = prm[9], prm[10]
     g = prm[11]
     gust_std, gust_tc = prm[12], prm[13]
     crash_speed, crash_cos_tilt = prm[14], prm[15]
@@ -140,42 +227,60 @@ def _integrate(x, cmd_w, thrust_cmd_n, prm, n_steps, dt, gust_noise, out_pos, ou
     ki0, ki1, ki2 = prm[19], prm[20], prm[21]
     kd0, kd1, kd2 = prm[22], prm[23], prm[24]
     il0, il1, il2 = prm[25], prm[26], prm[27]
+    f_max = 0.25 * t_max
     lag = 1.0 - math.exp(-dt / tau_m) if tau_m > 0.0 else 1.0
     gust_a = math.exp(-dt / gust_tc)
     gust_b = gust_std * math.sqrt(1.0 - gust_a * gust_a)
     t_cmd = min(max(thrust_cmd_n, 0.0), t_max)
+    mr, mp, my = _ROLL_MIX, _PITCH_MIX, _YAW_MIX
     for k in range(n_steps):
         wx, wy, wz = x[10], x[11], x[12]
         on_ground = x[26] > 0.5
-        # Rate PID (PX4 mc_rate_control: integrator frozen while landed, D on the measured rate).
+        # Torques the four motors give now (FLU, N m).
+        m0, m1, m2, m3 = x[13], x[14], x[15], x[16]
+        qx_n = arm * (mr[0] * m0 + mr[1] * m1 + mr[2] * m2 + mr[3] * m3)
+        qy_n = arm * (mp[0] * m0 + mp[1] * m1 + mp[2] * m2 + mp[3] * m3)
+        qz_n = k_yaw * (my[0] * m0 + my[1] * m1 + my[2] * m2 + my[3] * m3)
+        # Rate PID (PX4 mc_rate_control: integrator frozen while landed or while the allocation saturates,
+        # D on the measured rate).
         ex, ey, ez = cmd_w[0] - wx, cmd_w[1] - wy, cmd_w[2] - wz
-        if not on_ground:
+        if not on_ground and x[_PREV_SAT] < 0.5:
             x[17] = min(max(x[17] + ex * dt, -il0 / ki0), il0 / ki0) if ki0 > 0 else 0.0
             x[18] = min(max(x[18] + ey * dt, -il1 / ki1), il1 / ki1) if ki1 > 0 else 0.0
             x[19] = min(max(x[19] + ez * dt, -il2 / ki2), il2 / ki2) if ki2 > 0 else 0.0
-        # Angular acceleration measured last step (stored in the torque-derived slot below).
         ax_c = kp0 * ex + ki0 * x[17]
         ay_c = kp1 * ey + ki1 * x[18]
         az_c = kp2 * ez + ki2 * x[19]
-        # D term on the measured angular acceleration of the previous step: alpha = J^-1 (tau - w x Jw).
+        # D term on the measured angular acceleration: alpha = J^-1 (tau - w x Jw).
         hx, hy, hz = jx * wx, jy * wy, jz * wz
         gx, gy, gz = wy * hz - wz * hy, wz * hx - wx * hz, wx * hy - wy * hx
-        alx, aly, alz = (x[14] - gx) / jx, (x[15] - gy) / jy, (x[16] - gz) / jz
+        alx, aly, alz = (qx_n - gx) / jx, (qy_n - gy) / jy, (qz_n - gz) / jz
         ax_c -= kd0 * alx
         ay_c -= kd1 * aly
         az_c -= kd2 * alz
-        tcx = min(max(jx * ax_c + gx, -tau_max_xy), tau_max_xy)
-        tcy = min(max(jy * ay_c + gy, -tau_max_xy), tau_max_xy)
-        tcz = min(max(jz * az_c + gz, -tau_max_z), tau_max_z)
-        # Motors: first-order lag on thrust and torques.
-        x[13] += (t_cmd - x[13]) * lag
-        x[14] += (tcx - x[14]) * lag
-        x[15] += (tcy - x[15]) * lag
-        x[16] += (tcz - x[16]) * lag
+        # Mixer with PX4's desaturation: what the motors are asked for, not what the rate loop wanted.
+        saturated = _allocate(sp, t_cmd, jx * ax_c + gx, jy * ay_c + gy, jz * az_c + gz, arm, k_yaw, f_max)
+        if not on_ground:
+            x[_AIR_STEPS] += 1.0
+            x[_THRUST_CMD_SUM] += t_cmd
+            x[_THRUST_ALLOC_SUM] += sp[0] + sp[1] + sp[2] + sp[3]
+            if saturated:
+                x[_SAT_STEPS] += 1.0
+        x[_PREV_SAT] = 1.0 if saturated else 0.0
+        # Motors: first-order lag each.
+        x[13] += (sp[0] - x[13]) * lag
+        x[14] += (sp[1] - x[14]) * lag
+        x[15] += (sp[2] - x[15]) * lag
+        x[16] += (sp[3] - x[16]) * lag
+        m0, m1, m2, m3 = x[13], x[14], x[15], x[16]
+        thrust_n = m0 + m1 + m2 + m3
+        qx_n = arm * (mr[0] * m0 + mr[1] * m1 + mr[2] * m2 + mr[3] * m3)
+        qy_n = arm * (mp[0] * m0 + mp[1] * m1 + mp[2] * m2 + mp[3] * m3)
+        qz_n = k_yaw * (my[0] * m0 + my[1] * m1 + my[2] * m2 + my[3] * m3)
         # Rotation: Euler's equation, then the exact quaternion exponential for constant w over dt.
-        wx += (x[14] - gx) / jx * dt
-        wy += (x[15] - gy) / jy * dt
-        wz += (x[16] - gz) / jz * dt
+        wx += (qx_n - gx) / jx * dt
+        wy += (qy_n - gy) / jy * dt
+        wz += (qz_n - gz) / jz * dt
         qw, qx, qy, qz = x[6], x[7], x[8], x[9]
         wn = math.sqrt(wx * wx + wy * wy + wz * wz)
         half = 0.5 * wn * dt
@@ -203,7 +308,7 @@ def _integrate(x, cmd_w, thrust_cmd_n, prm, n_steps, dt, gust_noise, out_pos, ou
         bvx = r00 * vx + r10 * vy + r20 * vz
         bvy = r01 * vx + r11 * vy + r21 * vz
         bvz = r02 * vx + r12 * vy + r22 * vz
-        fbx, fby, fbz = -dx * bvx, -dy * bvy, x[13] / mass - dz * bvz
+        fbx, fby, fbz = -dx * bvx, -dy * bvy, thrust_n / mass - dz * bvz
         x[20] = gust_a * x[20] + gust_b * gust_noise[k, 0]
         x[21] = gust_a * x[21] + gust_b * gust_noise[k, 1]
         x[22] = gust_a * x[22] + gust_b * gust_noise[k, 2]
@@ -232,7 +337,8 @@ def _integrate(x, cmd_w, thrust_cmd_n, prm, n_steps, dt, gust_noise, out_pos, ou
             acx, acy, acz = 0.0, 0.0, 0.0
             wx, wy, wz = 0.0, 0.0, 0.0
             x[17], x[18], x[19] = 0.0, 0.0, 0.0
-            x[14], x[15], x[16] = 0.0, 0.0, 0.0
+            # the legs take the torque: the motors share the collective thrust evenly
+            x[13] = x[14] = x[15] = x[16] = 0.25 * thrust_n
             x[26] = 1.0
         else:
             x[26] = 0.0
@@ -274,16 +380,11 @@ class Quadrotor:
         weight_n = airframe.mass_kg * GRAVITY_M_S2
         self.max_thrust_n = weight_n * (a + b)
         self.hover_thrust_n = weight_n
-        per_motor_n = self.max_thrust_n / 4.0
-        # X layout: two motors on each side at ARM_LENGTH_M*sin(45 deg) from the roll axis, each able to swing
-        # half its range around a mid-throttle operating point.
-        tau_max_xy = 4.0 * 0.5 * per_motor_n * ARM_LENGTH_M * math.sqrt(0.5)
-        tau_max_z = 4.0 * 0.5 * per_motor_n * YAW_TORQUE_PER_THRUST_M
         jx, jy, jz = airframe.inertia_kg_m2
         dxd, dyd, dzd = airframe.drag_coeff_per_s
         self._prm = np.array([
             airframe.mass_kg, self.max_thrust_n, airframe.motor_time_constant_s,
-            jx, jy, jz, dxd, dyd, dzd, tau_max_xy, tau_max_z, GRAVITY_M_S2,
+            jx, jy, jz, dxd, dyd, dzd, moment_arm_m(airframe), airframe.yaw_moment_per_thrust_m, GRAVITY_M_S2,
             gust_std_m_s2, GUST_TIME_CONSTANT_S,
             GROUND_CRASH_SPEED_M_S, math.cos(math.radians(GROUND_CRASH_TILT_DEG)),
             *RATE_P, *RATE_I, *RATE_D, *RATE_I_LIMIT_RAD_S2,
@@ -291,6 +392,7 @@ class Quadrotor:
         self._max_rates = (airframe.max_rate_rad_s, airframe.max_rate_rad_s, airframe.max_yaw_rate_rad_s)
         self._weight_n, self._curve_a, self._curve_b = weight_n, a, b
         self._cmd_w = np.zeros(3)
+        self._motor_sp = np.zeros(4)
         self._buf_n = 0
         self._out_pos = np.empty((0, 3))
         self._out_speed = np.empty(0)
@@ -327,7 +429,7 @@ class Quadrotor:
             x[_ON_GROUND] = 1.0
         else:
             x[_VEL:_VEL + 3] = vel
-            x[_THRUST] = self.hover_thrust_n
+            x[_MOTORS:_MOTORS + 4] = 0.25 * self.hover_thrust_n
         x[_T] = t_s
         self._x = x
         self._rng = np.random.default_rng(self.seed)
@@ -378,7 +480,8 @@ class Quadrotor:
         noise = self._noise[self._noise_i:self._noise_i + n]
         self._noise_i += n
         t0 = self._x[_T]
-        hit = _integrate(self._x, w, thrust_n, self._prm, n, self.physics_dt_s, noise, self._out_pos, self._out_speed)
+        hit = _integrate(self._x, w, thrust_n, self._prm, n, self.physics_dt_s, noise, self._out_pos, self._out_speed,
+                         self._motor_sp)
         if hit >= 0:
             t_hit = t0 + (hit + 1) * self.physics_dt_s
             self.crash = CrashReport(t_hit, self._out_pos[hit].copy(), "ground", float(self._out_speed[hit]))
@@ -410,7 +513,23 @@ class Quadrotor:
 
     @property
     def thrust_n(self) -> float:
-        return float(self._x[_THRUST])
+        """Collective thrust the motors give now (N)."""
+        return float(self._x[_MOTORS:_MOTORS + 4].sum())
+
+    @property
+    def motor_thrusts_n(self) -> np.ndarray:
+        """The four motor thrusts (N), PX4 quad-x order (front right, rear left, front left, rear right)."""
+        return self._x[_MOTORS:_MOTORS + 4].copy()
+
+    @property
+    def motor_stats(self) -> MotorStats:
+        """Allocator saturation since the last `reset` (airborne steps only: on the ground idle motors are at 0)."""
+        x = self._x
+        air = float(x[_AIR_STEPS])
+        return MotorStats(airborne_s=air * self.physics_dt_s,
+                          saturated_fraction=float(x[_SAT_STEPS]) / air if air > 0 else 0.0,
+                          thrust_delivered_ratio=(float(x[_THRUST_ALLOC_SUM]) / float(x[_THRUST_CMD_SUM])
+                                                  if x[_THRUST_CMD_SUM] > 0 else 1.0))
 
     # --- internals ------------------------------------------------------------------------------
 
@@ -434,8 +553,7 @@ class Quadrotor:
         x[_VEL:_VEL + 3] = 0.0
         x[_W:_W + 3] = 0.0
         x[_ACC:_ACC + 3] = 0.0
-        x[_THRUST] = 0.0
-        x[_TAU:_TAU + 3] = 0.0
+        x[_MOTORS:_MOTORS + 4] = 0.0
         self._state = None
 
     def _snapshot(self) -> QuadState:
@@ -449,7 +567,7 @@ class Quadrotor:
             vel_enu_m_s=x[_VEL:_VEL + 3].copy(),
             q_enu_flu=q,
             rates_flu_rad_s=x[_W:_W + 3].copy(),
-            thrust_n=float(x[_THRUST]),
+            thrust_n=float(x[_MOTORS:_MOTORS + 4].sum()),
             accel_enu_m_s2=x[_ACC:_ACC + 3].copy(),
             on_ground=bool(x[_ON_GROUND] > 0.5),
         )

@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -189,3 +190,61 @@ def test_obstacle_contact_is_a_crash(airframe):
     # Placed inside an obstacle: a crash at once.
     quad.reset((5.0, 0.0, 1.0))
     assert quad.crash is not None and quad.crash.what == "obstacle"
+
+
+@pytest.fixture(scope="module")
+def sih_airframe() -> AirframeConfig:
+    from mavrl_deploy.config import load_config
+
+    return load_config(str(Path(__file__).resolve().parent.parent / "calibration" / "px4-sih.toml")).airframe
+
+
+def bang_bang(quad: Quadrotor, amplitude_rad_s: float, thrust: float, seconds: float = 2.0, half_period_s: float = 0.05):
+    """Roll and pitch rate demands that reverse every half period (an MPC chattering at its rate bound)."""
+    n_half = int(round(half_period_s / 0.01))
+    for i in range(int(round(seconds / 0.01))):
+        sign = 1.0 if (i // n_half) % 2 == 0 else -1.0
+        quad.step(RateThrustCommand(np.array([sign * amplitude_rad_s, -sign * amplitude_rad_s, 0.0]), thrust), 0.01)
+    return quad.state
+
+
+def test_motors_share_thrust_and_torque_unsaturated(airframe):
+    quad = Quadrotor(airframe, gust_std_m_s2=0.0)
+    quad.reset((0.0, 0.0, 20.0))
+    np.testing.assert_allclose(quad.motor_thrusts_n, airframe.mass_kg * GRAVITY_M_S2 / 4.0)
+    s = hold(quad, (0.5, 0.0, 0.0), airframe.hover_thrust, 0.5, dt=0.002)
+    f = quad.motor_thrusts_n
+    assert f.sum() == pytest.approx(s.thrust_n)
+    assert np.all(f > 0.0) and np.all(f < airframe.thrust_to_weight * airframe.mass_kg * GRAVITY_M_S2 / 4.0)
+    assert quad.motor_stats.saturated_fraction == 0.0
+    assert quad.motor_stats.thrust_delivered_ratio == pytest.approx(1.0)
+    assert quad.motor_stats.airborne_s == pytest.approx(0.5)
+
+
+def test_rate_demand_beyond_torque_authority_saturates_and_sinks(sih_airframe):
+    # PX4 SIH's motors give ~78 rad/s^2 around hover: rate reversals of +-3.84 rad/s every 50 ms need several
+    # times that, so the allocator pins motors, the attitude is not flown and the vehicle sinks.
+    af = dataclasses.replace(sih_airframe, max_rate_rad_s=3.84)
+    quad = Quadrotor(af, gust_std_m_s2=0.0)
+    quad.reset((0.0, 0.0, 10.0))
+    s = bang_bang(quad, 3.84, af.hover_thrust)
+    assert quad.motor_stats.saturated_fraction > 0.5
+    assert s.pos_enu_m[2] < 9.0
+    # Within the authority the same pattern saturates nothing and holds altitude.
+    quad.reset((0.0, 0.0, 10.0))
+    s = bang_bang(quad, 0.3, af.hover_thrust)
+    assert quad.motor_stats.saturated_fraction == 0.0
+    assert s.pos_enu_m[2] == pytest.approx(10.0, abs=0.05)
+
+
+def test_full_thrust_gives_up_thrust_for_torque(sih_airframe):
+    # PX4's airmode-off allocation: with every motor at full thrust, a torque can only come from lowering some.
+    quad = Quadrotor(sih_airframe, gust_std_m_s2=0.0)
+    quad.reset((0.0, 0.0, 30.0))
+    hold(quad, (0.0, 0.0, 0.0), 1.0, 0.2)
+    assert quad.motor_stats.thrust_delivered_ratio == pytest.approx(1.0)
+    s = hold(quad, (1.5, 0.0, 0.0), 1.0, 0.3)
+    stats = quad.motor_stats
+    assert stats.saturated_fraction > 0.5
+    assert stats.thrust_delivered_ratio < 1.0
+    assert s.rates_flu_rad_s[0] == pytest.approx(1.5, abs=0.2)   # the rate is still flown

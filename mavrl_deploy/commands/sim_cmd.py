@@ -121,5 +121,5 @@ def _run(args: argparse.Namespace) -> int:
     ap = server.autopilot
     print(f"stopped at sim time {ap.time_s:.2f} s; camera frames rendered {server.frames_rendered}, dropped "
           f"{server.frames_skipped} (render slower than the frame rate); autopilot ticks late {ap.overruns} "
-          f"(worst {ap.max_overrun_s * 1e3:.1f} ms)", flush=True)
+          f"(worst {ap.max_overrun_s * 1e3:.1f} ms); {ap.quad.motor_stats.describe()}", flush=True)
     return 0

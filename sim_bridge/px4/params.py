@@ -23,6 +23,7 @@ class ParamSpec:
 
 def px4_params(cfg: DroneConfig) -> dict[str, ParamSpec]:
     af = cfg.airframe
+    att_p = cfg.mavlink.attitude_p_per_s  # the gains the flight daemon's attitude targets are built for
     return {
         "COM_OF_LOSS_T": ParamSpec(1.0, False, "offboard setpoints older than this (s) are lost"),
         "COM_OBL_RC_ACT": ParamSpec(0, True, "offboard-loss action: 0 position, 4 land, 5 hold"),
@@ -46,9 +47,9 @@ def px4_params(cfg: DroneConfig) -> dict[str, ParamSpec]:
         "MPC_HOLD_DZ": ParamSpec(0.1, False, "position mode: stick dead zone (0..1)"),
         "COM_RC_LOSS_T": ParamSpec(0.5, False, "sticks (MANUAL_CONTROL) older than this (s) count as centred"),
         "MPC_TILTMAX_AIR": ParamSpec(af.max_tilt_deg, False, "tilt limit (deg)"),
-        "MC_ROLL_P": ParamSpec(6.5, False, "roll attitude gain (1/s)"),
-        "MC_PITCH_P": ParamSpec(6.5, False, "pitch attitude gain (1/s)"),
-        "MC_YAW_P": ParamSpec(2.8, False, "yaw attitude gain (1/s)"),
+        "MC_ROLL_P": ParamSpec(att_p[0], False, "roll attitude gain (1/s)"),
+        "MC_PITCH_P": ParamSpec(att_p[1], False, "pitch attitude gain (1/s)"),
+        "MC_YAW_P": ParamSpec(att_p[2], False, "yaw attitude gain (1/s)"),
         "MC_ROLLRATE_MAX": ParamSpec(math.degrees(af.max_rate_rad_s), False, "roll rate limit (deg/s)"),
         "MC_PITCHRATE_MAX": ParamSpec(math.degrees(af.max_rate_rad_s), False, "pitch rate limit (deg/s)"),
         "MC_YAWRATE_MAX": ParamSpec(math.degrees(af.max_yaw_rate_rad_s), False, "yaw rate limit (deg/s)"),
