@@ -524,6 +524,7 @@ class FillingDisk:
         return getattr(self._f, name)
 
 
+@pytest.mark.slow
 @pytest.mark.integration
 def test_disk_full_in_flight_stops_logging_with_an_event_and_the_flight_goes_on(tmp_path, tmp_path_factory, monkeypatch):
     import builtins

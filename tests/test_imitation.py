@@ -76,6 +76,7 @@ def test_beta_is_cloning_first_then_decays_to_the_student():
     assert [beta_for_round(r, ic) for r in range(6)] == [1.0, 0.75, 0.5, 0.25, 0.0, 0.0]
 
 
+@pytest.mark.slow
 def test_fit_actor_learns_a_labelled_mapping():
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(4000, 263)).astype(np.float32)
