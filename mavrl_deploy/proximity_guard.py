@@ -236,6 +236,26 @@ class ProximityGuard:
         return ProximityVerdict(limit, u, dist, kind, speed, brake)
 
 
+def proximity_limited_action(accel_heading_m_s2: np.ndarray, yaw_enu_rad: float, vel_enu_m_s: np.ndarray,
+                             verdict: ProximityVerdict, decel_m_s2: float) -> np.ndarray:
+    """The heading-frame acceleration with the guard's cap enforced: while the velocity along the guarded direction
+    exceeds the cap, the acceleration along it becomes a decel_m_s2 brake; across it (steering around) and
+    vertically it is kept. Unchanged when the verdict caps nothing."""
+    acc = np.array(accel_heading_m_s2, dtype=float)
+    u = verdict.direction_enu
+    if u is None or math.isinf(verdict.limit_m_s):
+        return acc
+    v_along = float(vel_enu_m_s[0] * u[0] + vel_enu_m_s[1] * u[1])
+    if v_along <= verdict.limit_m_s:
+        return acc
+    c, s = math.cos(yaw_enu_rad), math.sin(yaw_enu_rad)
+    u_h = np.array([c * u[0] + s * u[1], -s * u[0] + c * u[1]])     # the direction in the heading frame
+    along = float(acc[:2] @ u_h)
+    acc[:2] += (min(-decel_m_s2, along) - along) * u_h
+    return acc
+
+
 __all__ = ["FREE", "FramePoints", "GuardParams", "ProximityGuard", "ProximityVerdict", "allowed_speed_m_s",
-           "corridor_distance_m", "frame_points", "missing_ground_distance_m", "stopping_distance_m",
+           "corridor_distance_m", "frame_points", "missing_ground_distance_m", "proximity_limited_action",
+           "stopping_distance_m",
            "window_missing_fraction"]

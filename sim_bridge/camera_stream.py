@@ -47,6 +47,8 @@ DEFAULT_CAMERA_ADDRESS = "unix:/tmp/mavrl-sim-camera.sock"
 MAGIC = b"MVD1"
 HEADER = struct.Struct("<4sHHQddHHffffI8x")
 HEADER_LEN = HEADER.size
+# The largest image side a header may announce (config.CameraConfig's limit): a client never allocates more.
+MAX_SIDE_PX = 4096
 assert HEADER_LEN == 64
 
 
@@ -88,6 +90,8 @@ def decode_header(header: bytes) -> tuple[int, float, float, CameraIntrinsics, i
     magic, hlen, _flags, seq, stamp, sent, w, h, fx, fy, cx, cy, n = HEADER.unpack(header)
     if magic != MAGIC or hlen != HEADER_LEN:
         raise CameraStreamError(f"camera frame header: magic {magic!r} / length {hlen}; expected {MAGIC!r} / {HEADER_LEN}")
+    if not (1 <= w <= MAX_SIDE_PX and 1 <= h <= MAX_SIDE_PX):
+        raise CameraStreamError(f"camera frame header: image {w}x{h}; expected 1..{MAX_SIDE_PX} px a side")
     if n != w * h * 2:
         raise CameraStreamError(f"camera frame header: payload {n} bytes for {w}x{h}; expected {w * h * 2}")
     return seq, stamp, sent, CameraIntrinsics(w, h, float(fx), float(fy), float(cx), float(cy)), n
@@ -309,8 +313,8 @@ class SimCameraClient:
                         self._latest_sent_s = sent
                         self.stats.frames += 1
                         self._cond.notify_all()
-            except (OSError, ConnectionError, CameraStreamError) as exc:
-                self.stats.last_error = str(exc)
+            except Exception as exc:  # noqa: BLE001 - a bad stream (or a bug) drops the connection, never the thread
+                self.stats.last_error = f"{type(exc).__name__}: {exc}"
             finally:
                 self._sock = None
                 sock.close()

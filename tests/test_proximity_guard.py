@@ -18,6 +18,7 @@ from mavrl_deploy.proximity_guard import (
     allowed_speed_m_s,
     corridor_distance_m,
     frame_points,
+    proximity_limited_action,
     stopping_distance_m,
 )
 from mavrl_deploy.records import CameraIntrinsics
@@ -118,3 +119,17 @@ def test_a_region_seen_a_moment_ago_that_now_reads_no_data_keeps_its_points():
     assert v.kind == "memory" and v.distance_m == pytest.approx(4.9, abs=0.05)
     g.on_frame(blank, K, cam, q, 1.6)              # past memory_s: forgotten
     assert g.check(high, [3.0, 0.0, 0.0]).distance_m == math.inf
+
+
+def test_the_cap_brakes_along_the_guarded_direction_and_keeps_the_rest():
+    from mavrl_deploy.proximity_guard import ProximityVerdict
+
+    east = ProximityVerdict(1.0, np.array([1.0, 0.0]), 3.0, "depth", 2.0)
+    # heading north (yaw 90 deg): east is the heading frame's -y (right)
+    acc = proximity_limited_action(np.array([1.0, -2.0, 0.3]), math.pi / 2, np.array([2.0, 0.5, 0.0]), east, 3.0)
+    np.testing.assert_allclose(acc, [1.0, 3.0, 0.3], atol=1e-12)     # along east: -3 m/s^2; north and up kept
+    slow = proximity_limited_action(np.array([1.0, -2.0, 0.3]), math.pi / 2, np.array([0.5, 0.5, 0.0]), east, 3.0)
+    np.testing.assert_allclose(slow, [1.0, -2.0, 0.3])                  # under the cap: untouched
+    np.testing.assert_allclose(proximity_limited_action(np.ones(3), 0.0, np.array([5.0, 0, 0]), FREE, 3.0), np.ones(3))
+    harder = proximity_limited_action(np.array([-4.0, 0.0, 0.0]), 0.0, np.array([2.0, 0.0, 0.0]), east, 3.0)
+    np.testing.assert_allclose(harder, [-4.0, 0.0, 0.0])                # a harder brake already asked is kept
