@@ -10,7 +10,9 @@ exposure), in world ENU:
   each side and as high above and below; the nearest valid point in it ahead is the obstacle distance;
 - the unknown: a no-data pixel whose ray would meet flat ground (z = 0) within the camera's range should have
   seen that ground. When most of the expected ground in the corridor from some distance on is missing, something
-  without a stereo return (a textureless wall) stands there: the obstacle distance is the first such distance.
+  without a stereo return (a textureless wall) stands there: the obstacle distance is the first such distance,
+  and the region stays where it was found while nothing contradicts it (closer up, the wall hides all the
+  ground in view).
   Rays that meet no ground within range (level or up, beyond the range) stay free, as before: no data there is
   the truth, open space. And when the flight direction's window is mostly no data now but held valid points a
   moment ago (within memory_s), those points still count: they were not beyond range then.
@@ -41,6 +43,10 @@ MIN_GROUND_SAMPLES = 6
 BRAKE_EXCESS_M_S = 0.5
 # The flight-direction window for the "mostly no data now" test: rays within this angle of the direction.
 WINDOW_HALF_ANGLE_DEG = 12.0
+# A remembered unknown region is contradicted by the corridor's ground showing this far beyond it.
+UNKNOWN_CONTRADICTION_M = 0.3
+# Remembered unknown regions kept at most (one is added per check that finds one).
+MAX_UNKNOWN_POINTS = 64
 
 
 @dataclass(frozen=True)
@@ -157,23 +163,26 @@ def corridor_distance_m(points_enu_m: np.ndarray, pos_enu_m: np.ndarray, dir_xy:
 
 
 def missing_ground_distance_m(ground_enu_m: np.ndarray, missing: np.ndarray, pos_enu_m: np.ndarray, dir_xy: np.ndarray,
-                              half_width_m: float, unknown_fraction: float) -> float:
-    """The nearest along-track distance from which at least unknown_fraction of the corridor's expected ground is
-    missing (MIN_GROUND_SAMPLES at least): an obstacle without a return stands there. inf if none."""
+                              half_width_m: float, unknown_fraction: float) -> tuple[float, float]:
+    """(the nearest along-track distance from which at least unknown_fraction of the corridor's expected ground is
+    missing, MIN_GROUND_SAMPLES at least: an obstacle without a return stands there, or inf; the farthest
+    along-track distance at which the corridor's ground shows, or -inf)."""
     if len(ground_enu_m) == 0:
-        return math.inf
+        return math.inf, -math.inf
     rel = ground_enu_m[:, :2] - pos_enu_m[:2]
     along = rel[:, 0] * dir_xy[0] + rel[:, 1] * dir_xy[1]
     lateral = np.abs(rel[:, 1] * dir_xy[0] - rel[:, 0] * dir_xy[1])
     inside = (along > 0.0) & (lateral <= half_width_m)
+    shown = inside & ~missing
+    farthest_shown = float(along[shown].max()) if np.any(shown) else -math.inf
     if np.count_nonzero(inside) < MIN_GROUND_SAMPLES:
-        return math.inf
+        return math.inf, farthest_shown
     order = np.argsort(along[inside])
     a, m = along[inside][order], missing[inside][order].astype(np.float64)
     n_after = np.arange(len(a), 0, -1)                        # samples from i to the end
     frac_after = np.cumsum(m[::-1])[::-1] / n_after
     ok = (frac_after >= unknown_fraction) & (n_after >= MIN_GROUND_SAMPLES) & (m > 0.0)
-    return float(a[np.argmax(ok)]) if np.any(ok) else math.inf
+    return (float(a[np.argmax(ok)]) if np.any(ok) else math.inf), farthest_shown
 
 
 def window_missing_fraction(fp: FramePoints, dir_xy: np.ndarray) -> float:
@@ -190,15 +199,35 @@ class ProximityGuard:
     def __init__(self, params: GuardParams) -> None:
         self.p = params
         self._frames: list[FramePoints] = []
+        self._unknown: list[tuple[float, np.ndarray]] = []    # (last confirmed, world point) of unknown regions
 
     def reset(self) -> None:
         self._frames.clear()
+        self._unknown.clear()
 
     def on_frame(self, depth_mm, intrinsics, cam_pos_enu_m, q_enu_cam, t_s: float, ground_z_m: float = 0.0) -> None:
         """A new frame with the camera's pose at its exposure (world ENU, q_enu_cam: optical frame -> ENU)."""
         fp = frame_points(depth_mm, intrinsics, cam_pos_enu_m, q_enu_cam, t_s, self.p.depth_min_m, self.p.depth_max_m,
                           ground_z_m=ground_z_m)
         self._frames = [f for f in self._frames if t_s - f.t_s <= self.p.memory_s and f.t_s < t_s] + [fp]
+
+    def _unknown_kept(self, t_s: float, pos: np.ndarray, u: np.ndarray, half: float, shown_to_m: float) -> float:
+        """The nearest remembered unknown region still ahead in the corridor. Close up, a wall without a return
+        hides all the ground in view, so the newest frame alone would place it at the nearest ground it can
+        see; a region found further out stays where it was found while nothing contradicts it (the corridor's
+        ground showing beyond it), and is forgotten memory_s after it was last in the corridor uncontradicted."""
+        kept, nearest = [], math.inf
+        for t0, point in self._unknown:
+            along, lateral = _along_lateral(point[None], pos, u)
+            in_corridor = along[0] > 0.0 and lateral[0] <= half
+            if in_corridor and shown_to_m > along[0] + UNKNOWN_CONTRADICTION_M:
+                continue                                  # the ground beyond it shows: nothing stands there
+            if in_corridor:
+                t0, nearest = t_s, min(nearest, float(along[0]))
+            if t_s - t0 <= self.p.memory_s:
+                kept.append((t0, point))
+        self._unknown = kept
+        return nearest
 
     def check(self, pos_enu_m, vel_cmd_enu_m_s) -> ProximityVerdict:
         """The speed cap along the commanded velocity's horizontal direction, from the newest frame (and, where
@@ -213,8 +242,12 @@ class ProximityGuard:
         half = p.radius_m + p.margin_m
         newest = self._frames[-1]
         dist, kind = corridor_distance_m(newest.points_enu_m, pos, u, half, half), "depth"
-        d_unknown = missing_ground_distance_m(newest.ground_enu_m, newest.ground_missing, pos, u, half,
-                                              p.unknown_fraction)
+        d_unknown, shown_to = missing_ground_distance_m(newest.ground_enu_m, newest.ground_missing, pos, u, half,
+                                                        p.unknown_fraction)
+        d_kept = self._unknown_kept(newest.t_s, pos, u, half, shown_to)
+        if math.isfinite(d_unknown) and d_unknown < d_kept - UNKNOWN_CONTRADICTION_M:     # a nearer region
+            self._unknown.append((newest.t_s, pos + np.array([u[0], u[1], 0.0]) * d_unknown))
+        d_unknown = min(d_unknown, d_kept)
         if d_unknown < dist:
             dist, kind = d_unknown, "unknown"
         if len(self._frames) > 1 and window_missing_fraction(newest, u) >= p.unknown_fraction:
@@ -222,6 +255,7 @@ class ProximityGuard:
                 d = corridor_distance_m(f.points_enu_m, pos, u, half, half)
                 if d < dist:
                     dist, kind = d, "memory"
+        self._unknown = self._unknown[-MAX_UNKNOWN_POINTS:]
         if math.isinf(dist):
             return ProximityVerdict(math.inf, u, math.inf, "", speed)
         free = dist - half
@@ -234,6 +268,11 @@ class ProximityGuard:
                      f"{stopping_distance_m(speed, p.latency_s, p.decel_m_s2):.2f} m to stop, "
                      f"{max(free, 0.0):.2f} m free (radius {p.radius_m:g} + margin {p.margin_m:g} m)")
         return ProximityVerdict(limit, u, dist, kind, speed, brake)
+
+
+def _along_lateral(points_enu_m: np.ndarray, pos_enu_m: np.ndarray, dir_xy: np.ndarray):
+    rel = points_enu_m[:, :2] - pos_enu_m[:2]
+    return rel[:, 0] * dir_xy[0] + rel[:, 1] * dir_xy[1], np.abs(rel[:, 1] * dir_xy[0] - rel[:, 0] * dir_xy[1])
 
 
 def proximity_limited_action(accel_heading_m_s2: np.ndarray, yaw_enu_rad: float, vel_enu_m_s: np.ndarray,

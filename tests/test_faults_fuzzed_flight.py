@@ -30,12 +30,15 @@ def empty_world():
 
 
 @settings(max_examples=1, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow,
+                                 HealthCheck.large_base_example, HealthCheck.data_too_large])
 @given(data=st.data())
 def test_a_flight_under_fuzzed_mavlink_both_ways_ends_hovering_or_landed(flight_models, empty_world, tmp_path, data):
     cfg = small_config(brake_timeout_s=2.0)
-    down = st.sampled_from(sorted(LINK_MESSAGES)).flatmap(lambda k: LINK_MESSAGES[k])
-    up = st.sampled_from(sorted(SIM_MESSAGES)).flatmap(lambda k: SIM_MESSAGES[k])
+    # A pool drawn up front (one per message kind, twice), injected round-robin through the flight.
+    down = [pack(data.draw(LINK_MESSAGES[k]), 1, 1) for k in sorted(LINK_MESSAGES) * 2]
+    up = [pack(data.draw(SIM_MESSAGES[k]), cfg.mavlink.source_system, cfg.mavlink.source_component)
+          for k in sorted(SIM_MESSAGES) * 2]
     state = {"next": 0.0, "t0": None, "down": 0, "up": 0}
 
     def inject(loop, sim, relay, t):
@@ -44,10 +47,9 @@ def test_a_flight_under_fuzzed_mavlink_both_ways_ends_hovering_or_landed(flight_
             return
         state["next"] = t + INJECT_PERIOD_S
         for _ in range(3):
-            relay.daemon_side.sendto(pack(data.draw(down), 1, 1), relay.daemon_addr)
+            relay.daemon_side.sendto(down[state["down"] % len(down)], relay.daemon_addr)
             state["down"] += 1
-        relay.autopilot_side.sendto(pack(data.draw(up), cfg.mavlink.source_system, cfg.mavlink.source_component),
-                                    relay.autopilot_addr)
+        relay.autopilot_side.sendto(up[state["up"] % len(up)], relay.autopilot_addr)
         state["up"] += 1
 
     f = fly_faulted(cfg, empty_world, flight_models["goal"], tmp_path, inject, relay=True, max_sim_s=60.0)

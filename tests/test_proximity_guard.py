@@ -133,3 +133,17 @@ def test_the_cap_brakes_along_the_guarded_direction_and_keeps_the_rest():
     np.testing.assert_allclose(proximity_limited_action(np.ones(3), 0.0, np.array([5.0, 0, 0]), FREE, 3.0), np.ones(3))
     harder = proximity_limited_action(np.array([-4.0, 0.0, 0.0]), 0.0, np.array([2.0, 0.0, 0.0]), east, 3.0)
     np.testing.assert_allclose(harder, [-4.0, 0.0, 0.0])                # a harder brake already asked is kept
+
+
+def test_approaching_a_textureless_wall_keeps_it_where_it_was_found_when_it_hides_all_the_ground():
+    """Closer than ~4.4 m (2.5 m up, the camera's lower edge 29.5 deg down) the wall hides every ground ray in view;
+    the frame alone would put it at the nearest ground it can see. The region found further out stays."""
+    wall = world(boxes=[(8.0, 0.0, 2.5, 0.1, 10.0, 2.5, 0.0)])          # face at x = 7.9
+    g = ProximityGuard(P)
+    for i, x in enumerate((1.0, 2.0, 3.0, 4.0, 4.8, 5.5)):
+        pos = np.array([x, 0.0, 2.5])
+        d, cam, q = textureless(wall, world(), pos)
+        g.on_frame(d, K, cam, q, 0.1 * i)
+        v = g.check(pos, [2.0, 0.0, 0.0])
+        assert v.kind == "unknown" and abs(v.distance_m - (7.9 - x)) < 0.6, (x, v)
+    assert g.check(pos, [4.0, 0.0, 0.0]).brake is not None            # 2.4 m ahead: 4 m/s cannot stop in time
