@@ -13,7 +13,7 @@ MAVLink over UDP, MPC, supervisor, MCAP log), so the logs are what `mavrl fly` /
 1. record: the parent model flies seeded maps (seeds from --train-seed-base, Poisson radius --train-radius,
    sparser than the evaluation maps so that flights last) in the shifted domain until --log-minutes of flight
    logs are recorded (at most --train-maps flights; the paper's fine-tuning data came from flights too);
-2. fine-tune: `learning.finetune.run_finetune` on those logs (split by flight, the last 20% held out) into
+2. fine-tune: `learning.finetune.run.run_finetune` on those logs (split by flight, the last 20% held out) into
    OUT/model (never models/default); held-out Table II before/after, wall time;
 3. fly: the parent and the fine-tuned model on the same --eval-maps maps (seeds from --eval-seed-base,
    Poisson radius 4-5 m as bench/dry_run_success.py, none of them a recording map) in the shifted domain.
@@ -139,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--memory-batches", type=int, default=150, help="stage 2 batch budget (default 150)")
     args = ap.parse_args(argv)
 
-    from mavrl_deploy.learning.finetune import FinetuneConfig, run_finetune
+    from mavrl_deploy.learning.finetune.config import FinetuneConfig
+    from mavrl_deploy.learning.finetune.run import run_finetune
 
     out = Path(args.out)
     model = Path(args.model)

@@ -1,4 +1,4 @@
-"""`mavrl finetune` (mavrl_deploy/learning/finetune.py): real MCAP logs, a real exported (random-weight) model, every
+"""`mavrl finetune` (mavrl_deploy/learning/finetune/): real MCAP logs, a real exported (random-weight) model, every
 bad input, resume, and the export of the result (manifest: parent, logs by sha256, before/after errors).
 
 The logs are written by the flight log writer itself (FlightLogWriter on a ManualClock) from the sim camera's frames
@@ -93,7 +93,7 @@ def logs(tmp_path_factory) -> list[Path]:
 
 
 def tiny(**kw):
-    from mavrl_deploy.learning.finetune import TINY_CONFIG
+    from mavrl_deploy.learning.finetune.config import TINY_CONFIG
 
     return dataclasses.replace(TINY_CONFIG, vae_learning_rate=1e-3, memory_learning_rate=1e-3, **kw)
 
@@ -109,7 +109,7 @@ def spec():
 
 def test_log_reads_as_the_daemon_fed_it(logs):
     from mavrl_deploy.flightlog.reader import FlightLogReader
-    from mavrl_deploy.learning.finetune import read_flight_log
+    from mavrl_deploy.learning.finetune.logs import read_flight_log
 
     seq = read_flight_log(logs[0], spec(), 7, tiny())
     assert seq.n_steps == TICKS and seq.images.shape == (TICKS, 256, 256) and seq.images.dtype == np.uint8
@@ -125,7 +125,7 @@ def test_log_reads_as_the_daemon_fed_it(logs):
 
 
 def test_ticks_without_their_raw_frame_use_the_logged_network_input(tmp_path):
-    from mavrl_deploy.learning.finetune import read_flight_log
+    from mavrl_deploy.learning.finetune.logs import read_flight_log
 
     # /depth at 5 Hz: every other policy tick's raw frame is not in the log, its network input is.
     path = write_log(tmp_path / "half.mcap", 5, ticks=20, depth_rate_hz=5.0)
@@ -135,21 +135,23 @@ def test_ticks_without_their_raw_frame_use_the_logged_network_input(tmp_path):
 
 
 def test_pause_in_policy_ticks_starts_a_new_sequence(tmp_path):
-    from mavrl_deploy.learning.finetune import read_flight_log
+    from mavrl_deploy.learning.finetune.logs import read_flight_log
 
     seq = read_flight_log(write_log(tmp_path / "pause.mcap", 7, ticks=30, pause_after=18), spec(), 7, tiny())
     assert np.flatnonzero(seq.starts).tolist() == [0, 18]
 
 
 def test_log_without_depth_is_a_clear_error(tmp_path):
-    from mavrl_deploy.learning.finetune import FinetuneError, read_flight_log
+    from mavrl_deploy.learning.finetune.config import FinetuneError
+    from mavrl_deploy.learning.finetune.logs import read_flight_log
 
     with pytest.raises(FinetuneError, match=r"nodepth\.mcap: no depth frames on /depth.*depth_rate_hz"):
         read_flight_log(write_log(tmp_path / "nodepth.mcap", 8, ticks=20, depth_rate_hz=0.0), spec(), 7, tiny())
 
 
 def test_truncated_log_gives_its_readable_part_with_a_warning(logs, tmp_path):
-    from mavrl_deploy.learning.finetune import FinetuneError, read_flight_log
+    from mavrl_deploy.learning.finetune.config import FinetuneError
+    from mavrl_deploy.learning.finetune.logs import read_flight_log
 
     data = logs[1].read_bytes()
     cut = tmp_path / "cut.mcap"
@@ -164,7 +166,8 @@ def test_truncated_log_gives_its_readable_part_with_a_warning(logs, tmp_path):
 
 
 def test_too_few_frames_and_not_mcap_are_clear_errors(tmp_path):
-    from mavrl_deploy.learning.finetune import FinetuneError, read_flight_log
+    from mavrl_deploy.learning.finetune.config import FinetuneError
+    from mavrl_deploy.learning.finetune.logs import read_flight_log
 
     short = write_log(tmp_path / "short.mcap", 9, ticks=5)
     with pytest.raises(FinetuneError, match=r"short\.mcap: only 5 usable policy ticks"):
@@ -178,7 +181,8 @@ def test_too_few_frames_and_not_mcap_are_clear_errors(tmp_path):
 
 
 def test_other_camera_resolution_is_refused_or_skipped(logs, tmp_path):
-    from mavrl_deploy.learning.finetune import FinetuneError, load_flight_logs
+    from mavrl_deploy.learning.finetune.config import FinetuneError
+    from mavrl_deploy.learning.finetune.logs import load_flight_logs
 
     other = write_log(tmp_path / "d435i_424.mcap", 11, ticks=20, camera=OTHER)
     with pytest.raises(FinetuneError, match=r"d435i_424\.mcap: camera 424x240 .* but the first log .* is 212x120"):
@@ -195,7 +199,7 @@ def test_other_camera_resolution_is_refused_or_skipped(logs, tmp_path):
 
 
 def test_split_is_by_flight():
-    from mavrl_deploy.learning.finetune import split_flights
+    from mavrl_deploy.learning.finetune.logs import split_flights
 
     train, val = split_flights(list("abcdefghij"), 0.2)
     assert train == list("abcdefgh") and val == list("ij")
@@ -207,7 +211,8 @@ def test_split_is_by_flight():
 
 
 def test_model_without_torch_weights_says_what_is_missing(parent_model, logs, tmp_path):
-    from mavrl_deploy.learning.finetune import FinetuneError, run_finetune
+    from mavrl_deploy.learning.finetune.config import FinetuneError
+    from mavrl_deploy.learning.finetune.run import run_finetune
     from mavrl_deploy.manifest import hash_folder, read_manifest, write_manifest
 
     onnx_only = tmp_path / "onnx_only"
@@ -224,7 +229,8 @@ def test_model_without_torch_weights_says_what_is_missing(parent_model, logs, tm
 
 
 def test_too_few_training_frames_in_total(parent_model, logs, tmp_path):
-    from mavrl_deploy.learning.finetune import FinetuneError, run_finetune
+    from mavrl_deploy.learning.finetune.config import FinetuneError
+    from mavrl_deploy.learning.finetune.run import run_finetune
 
     with pytest.raises(FinetuneError, match=r"hold 80 usable policy ticks; at least 500 are needed"):
         run_finetune(logs, parent_model, tmp_path / "out", run_dir=tmp_path / "run", cfg=tiny(min_train_steps=500),
@@ -238,7 +244,8 @@ def test_cli_finetunes_and_exports_with_parent_logs_and_errors(parent_model, log
     import onnxruntime as ort
 
     from mavrl_deploy.cli import main
-    from mavrl_deploy.learning.finetune import FinetuneError, run_finetune
+    from mavrl_deploy.learning.finetune.config import FinetuneError
+    from mavrl_deploy.learning.finetune.run import run_finetune
     from mavrl_deploy.manifest import sha256_file, verify_model_dir
 
     out, run = tmp_path / "models" / "tuned", tmp_path / "run"
@@ -299,7 +306,9 @@ def test_cli_finetunes_and_exports_with_parent_logs_and_errors(parent_model, log
 
 def test_stage_resumes_from_its_checkpoint(logs, tmp_path):
     from mavrl_deploy.learning.checkpoint import load_checkpoint, make_random_checkpoint
-    from mavrl_deploy.learning.finetune import finetune_vae, load_flight_logs, pack, split_flights
+    from mavrl_deploy.learning.finetune.logs import load_flight_logs, split_flights
+    from mavrl_deploy.learning.finetune.packing import pack
+    from mavrl_deploy.learning.finetune.stages import finetune_vae
     from mavrl_deploy.learning.runio import read_csv
 
     vae, _, _, _ = load_checkpoint(make_random_checkpoint(tmp_path / "ckpt", seed=1))

@@ -49,7 +49,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from mavrl_deploy.learning.finetune import TINY_CONFIG, FinetuneConfig, FinetuneError, run_finetune
+    from mavrl_deploy.learning.finetune.config import TINY_CONFIG, FinetuneConfig, FinetuneError
+    from mavrl_deploy.learning.finetune.run import run_finetune
 
     cfg = TINY_CONFIG if args.preset == "tiny" else FinetuneConfig()
     overrides = {k: v for k, v in (("vae_max_minutes", args.vae_minutes), ("memory_max_minutes", args.memory_minutes),

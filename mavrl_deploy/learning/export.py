@@ -33,6 +33,7 @@ from torch import nn
 from mavrl_deploy import __version__ as MAVRL_VERSION
 from mavrl_deploy.learning.checkpoint import CHECKPOINT_FILES, POLICY_PERIOD_S, load_checkpoint
 from mavrl_deploy.learning.encoder_stem import space_to_depth_stem, stem_matches
+from mavrl_deploy.learning.folder_swap import swap_into_place
 from mavrl_deploy.learning.vae import IMAGE_SIZE_PX
 from mavrl_deploy.manifest import (
     GRAPH_FILES,
@@ -615,20 +616,9 @@ def _export(checkpoint_dir: Path, out: Path, name, parent_model_dir, fused: str,
         manifest = _build_manifest(name, tmp, cfg, memory, act_max, contract, roles, parity, parent, extra)
         write_manifest(tmp, manifest)
         _finalise_permissions(tmp)
-        _swap_into_place(tmp, out)
+        swap_into_place(tmp, out)
         log(f"export: wrote {out} ({', '.join(GRAPH_FILES[r] for r in roles)}, manifest.json, MODEL_CARD.md, torch/)")
         return ExportReport(out, manifest, worst, res["z_t_error"], keep_fused, res["p50_ms"]["split"], fused_ms)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _swap_into_place(tmp: Path, out: Path) -> None:
-    if out.exists():
-        old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
-        os.rmdir(old)
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, out)

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 
 from mavrl_deploy.learning.collect import load_sequences, sequence_files
 from mavrl_deploy.learning.memory import MemoryLSTM
+from mavrl_deploy.learning.resumable import budget_stop, load_train_state, save_train_state, save_weights, state_path
 from mavrl_deploy.learning.runio import LOG, append_csv, mark_done, plot_curves, write_json
 from mavrl_deploy.learning.stages import MEMORY_DIR, VAE_DIR, load_trained_memory, load_trained_vae
 from mavrl_deploy.learning.train_config import MemoryConfig, TrainConfig
@@ -147,9 +148,8 @@ def format_table2(table: dict[str, tuple[float, float]], horizon: int) -> list[s
 def run_train_memory(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     mc = cfg.memory
     out = run_dir / MEMORY_DIR
-    state_path = out / "train_state.pt"
-    if state_path.exists() and not resume:
-        raise FileExistsError(f"{state_path}: an LSTM run exists; pass --resume to continue or use another --run-dir")
+    if state_path(out).exists() and not resume:
+        raise FileExistsError(f"{state_path(out)}: an LSTM run exists; pass --resume to continue or use another --run-dir")
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.torch_threads)
     vae = load_trained_vae(run_dir)
@@ -176,29 +176,16 @@ def run_train_memory(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> d
     opt = torch.optim.Adam(memory.parameters(), lr=mc.learning_rate)
     st: dict[str, Any] = {"batches": 0, "best_val": float("inf"), "bad": 0, "elapsed_s": 0.0, "best_table": {}}
     rng = np.random.default_rng([cfg.seed, 4])
-    if state_path.exists():
-        saved = torch.load(state_path, map_location="cpu", weights_only=False)
-        memory.load_state_dict(saved["model"])
-        opt.load_state_dict(saved["optimizer"])
-        st = saved["state"]
-        rng.bit_generator.state = saved["rng"]
+    if (saved_st := load_train_state(out, memory, opt, rng)) is not None:
+        st = saved_st
         LOG.info("memory: resumed at batch %d", st["batches"])
     LOG.info("memory: %d training sequences, %d held-out; recon terms %s, T = %d", len(lat_train), len(lat_val),
              dict(zip(TERM_NAMES, mc.recon_terms, strict=True)), mc.horizon_steps)
     lat_t, x_t, starts_t = torch.from_numpy(lat_train), torch.from_numpy(train["x_t"]), torch.from_numpy(train["starts"])
     t_start, elapsed0 = time.monotonic(), st["elapsed_s"]
     run_loss: list[float] = []
-    stop_reason = ""
-    while True:
-        if st["bad"] >= mc.patience:
-            stop_reason = f"early stop: {mc.patience} validations without improvement"
-            break
-        if st["batches"] >= mc.max_batches:
-            stop_reason = f"max_batches {mc.max_batches}"
-            break
-        if elapsed0 + time.monotonic() - t_start >= mc.max_minutes * 60.0:
-            stop_reason = f"max_minutes {mc.max_minutes}"
-            break
+    while not (stop_reason := budget_stop(st, mc.max_batches, mc.max_minutes, mc.patience,
+                                         elapsed0 + time.monotonic() - t_start)):
         memory.train()
         rows = rng.choice(len(lat_train), size=min(mc.batch_seqs, len(lat_train)), replace=False)
         bi, ti = _targets(valid, rows, mc.targets_per_seq, rng)
@@ -220,13 +207,11 @@ def run_train_memory(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> d
             improved = ev["loss"] < st["best_val"]
             if improved:
                 st["best_val"], st["bad"], st["best_table"] = ev["loss"], 0, ev["table"]
-                torch.save({k: v.detach().clone() for k, v in memory.state_dict().items()}, out / "memory.pt")
+                save_weights(memory, out / "memory.pt")
             else:
                 st["bad"] += 1
             st["elapsed_s"] = elapsed0 + time.monotonic() - t_start
-            torch.save({"model": memory.state_dict(), "optimizer": opt.state_dict(), "state": st, "rng": rng.bit_generator.state},
-                       out / ".train_state.tmp.pt")
-            (out / ".train_state.tmp.pt").replace(state_path)
+            save_train_state(out, memory, opt, st, rng)
             row = {"batches": st["batches"], "train_loss": float(np.mean(run_loss)), "val_loss": ev["loss"],
                    "elapsed_s": st["elapsed_s"]}
             for n in TERM_NAMES:
@@ -240,7 +225,7 @@ def run_train_memory(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> d
     if not (out / "memory.pt").is_file():
         ev = evaluate_memory(memory, vae, val, lat_val, mc, seed=cfg.seed)
         st["best_val"], st["best_table"] = ev["loss"], ev["table"]
-        torch.save({k: v.detach().clone() for k, v in memory.state_dict().items()}, out / "memory.pt")
+        save_weights(memory, out / "memory.pt")
     best = load_trained_memory(run_dir)
     final = evaluate_memory(best, vae, val, lat_val, mc, max_targets=1000, seed=cfg.seed + 1)
     lines = format_table2(final["table"], mc.horizon_steps)

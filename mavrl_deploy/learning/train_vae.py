@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from mavrl_deploy.learning.collect import load_sequences, sequence_files
+from mavrl_deploy.learning.resumable import budget_stop, load_train_state, save_train_state, save_weights, state_path
 from mavrl_deploy.learning.runio import LOG, append_csv, mark_done, plot_curves
 from mavrl_deploy.learning.stages import VAE_DIR
 from mavrl_deploy.learning.train_config import TrainConfig
@@ -61,9 +62,8 @@ def evaluate_vae(vae: VAE, images: np.ndarray, batch: int = 64) -> dict[str, flo
 def run_train_vae(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> dict[str, Any]:
     vc = cfg.vae
     out = run_dir / VAE_DIR
-    state_path = out / "train_state.pt"
-    if state_path.exists() and not resume:
-        raise FileExistsError(f"{state_path}: a VAE run exists; pass --resume to continue or use another --run-dir")
+    if state_path(out).exists() and not resume:
+        raise FileExistsError(f"{state_path(out)}: a VAE run exists; pass --resume to continue or use another --run-dir")
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.torch_threads)
     train_files, val_files = split_files(sequence_files(run_dir), vc.val_fraction)
@@ -79,27 +79,14 @@ def run_train_vae(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> dict
     opt = torch.optim.Adam(vae.parameters(), lr=vc.learning_rate)
     st: dict[str, Any] = {"batches": 0, "best_val": float("inf"), "bad": 0, "elapsed_s": 0.0}
     rng = np.random.default_rng([cfg.seed, 3])
-    if state_path.exists():
-        saved = torch.load(state_path, map_location="cpu", weights_only=False)
-        vae.load_state_dict(saved["model"])
-        opt.load_state_dict(saved["optimizer"])
-        st = saved["state"]
-        rng.bit_generator.state = saved["rng"]
+    if (saved_st := load_train_state(out, vae, opt, rng)) is not None:
+        st = saved_st
         LOG.info("vae: resumed at batch %d (best held-out loss %.1f)", st["batches"], st["best_val"])
     t_start = time.monotonic()
     elapsed0 = st["elapsed_s"]
     run_loss: list[float] = []
-    stop_reason = ""
-    while True:
-        if st["bad"] >= vc.patience:
-            stop_reason = f"early stop: {vc.patience} validations without improvement"
-            break
-        if st["batches"] >= vc.max_batches:
-            stop_reason = f"max_batches {vc.max_batches}"
-            break
-        if elapsed0 + time.monotonic() - t_start >= vc.max_minutes * 60.0:
-            stop_reason = f"max_minutes {vc.max_minutes}"
-            break
+    while not (stop_reason := budget_stop(st, vc.max_batches, vc.max_minutes, vc.patience,
+                                         elapsed0 + time.monotonic() - t_start)):
         vae.train()
         idx = rng.integers(0, len(train), vc.batch_size)
         x = _batch(train, idx, rng.uniform(size=vc.batch_size) < vc.flip_prob)
@@ -119,13 +106,11 @@ def run_train_vae(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> dict
             if improved:
                 st["best_val"] = ev["loss"]
                 st["bad"] = 0
-                torch.save({k: v.detach().contiguous().clone() for k, v in vae.state_dict().items()}, out / "vae.pt")
+                save_weights(vae, out / "vae.pt")
             else:
                 st["bad"] += 1
             st["elapsed_s"] = elapsed0 + time.monotonic() - t_start
-            torch.save({"model": vae.state_dict(), "optimizer": opt.state_dict(), "state": st, "rng": rng.bit_generator.state},
-                       out / ".train_state.tmp.pt")
-            (out / ".train_state.tmp.pt").replace(state_path)
+            save_train_state(out, vae, opt, st, rng)
             row = {"batches": st["batches"], "images_seen": st["batches"] * vc.batch_size, "train_loss": float(np.mean(run_loss)),
                    "val_loss": ev["loss"], "val_recon": ev["recon"], "val_kl": ev["kl"], "val_mae_grey": ev["mae_grey"],
                    "elapsed_s": st["elapsed_s"]}
@@ -140,7 +125,7 @@ def run_train_vae(run_dir: Path, cfg: TrainConfig, resume: bool = False) -> dict
         # Stopped before the first validation (a tiny budget): evaluate and keep what there is.
         ev = evaluate_vae(vae, val)
         st["best_val"] = ev["loss"]
-        torch.save({k: v.detach().contiguous().clone() for k, v in vae.state_dict().items()}, out / "vae.pt")
+        save_weights(vae, out / "vae.pt")
     LOG.info("vae: done (%s) after %d batches, best held-out loss %.1f", stop_reason, st["batches"], st["best_val"])
     summary = {"batches": st["batches"], "best_val_loss": st["best_val"], "stop": stop_reason}
     mark_done(out, summary)
