@@ -18,27 +18,23 @@ from mavrl_deploy.config import DroneConfig
 from mavrl_deploy.frames import quat_from_yaw_enu, yaw_from_quat_enu_flu
 from sim_bridge.px4 import manual, messages, setpoints
 from sim_bridge.px4.commander import Px4Commander
-from sim_bridge.px4.controllers import attitude_control, posvel_control
 from sim_bridge.px4.ids import COMPONENT_ID, CONTROL_RATE_HZ, DEFAULT_LISTEN, DEFAULT_SEND_TO, FORCE_MAGIC, SYSTEM_ID
-from sim_bridge.px4.messages import HOME_ALT_AMSL_M, TelemetryView, enu_from_lat_lon, telemetry_view
+from sim_bridge.px4.messages import HOME_ALT_AMSL_M, TelemetryView, enu_from_lat_lon
 from sim_bridge.px4.mission import MissionServer
+from sim_bridge.px4.mode_control import Px4ModeControl
 from sim_bridge.px4.modes import (
     LANDED_ON_GROUND,
     MODE_LAND,
     MODE_LOITER,
-    MODE_OFFBOARD,
-    MODE_POSCTL,
     MODE_TAKEOFF,
     decode_px4_custom_mode,
 )
 from sim_bridge.px4.params import MAX_MSG_ID, param_set_value, param_value_message, px4_params, whole_command_param
 from sim_bridge.px4.setpoints import Setpoint
-from sim_bridge.px4.streams import StreamSchedule
+from sim_bridge.px4.telemetry import Px4Telemetry
 from sim_bridge.px4.transport import Peer, UdpTransport
 from sim_bridge.quadrotor import CrashReport, Quadrotor
 
-# Hold modes brake to below this speed before latching the hold point (PX4's braking in position mode).
-HOLD_LATCH_SPEED_M_S = 0.3
 # MAV_CMD_DO_REPOSITION param2: the only flag PX4 knows; any other bit is UNSUPPORTED.
 REPOSITION_CHANGE_MODE = mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
 INT32_MAX = 2**31 - 1
@@ -47,7 +43,7 @@ MODE_AND_ARM_COMMANDS = (mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_CMD_D
                          mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_DO_REPOSITION)
 
 
-class SimAutopilot(Px4Commander):
+class SimAutopilot(Px4Commander, Px4ModeControl, Px4Telemetry):
     """PX4-like autopilot: MAVLink over UDP in front, the simulated quadrotor behind.
 
     Lockstep: call `step(dt_s)`; everything (UDP input, control, physics, telemetry) happens inside it.
@@ -504,140 +500,6 @@ class SimAutopilot(Px4Commander):
             return
         if sp is not None:
             self._setpoint = sp
-
-    # --- control ------------------------------------------------------------------------------------
-
-    def _control(self, dt: float) -> tuple[tuple[float, float, float], float]:
-        """Rate setpoint (FLU) and normalised thrust for the next tick."""
-        zero = (0.0, 0.0, 0.0)
-        if not self.armed or self.crash is not None:
-            self._rates_sp_flu, self._thrust_sp = zero, 0.0
-            return zero, 0.0
-        landed = self.landed_state == LANDED_ON_GROUND
-        nan3 = (math.nan, math.nan, math.nan)
-        if self.mode == MODE_OFFBOARD:
-            sp = self._setpoint
-            if sp is None or not self.offboard_signal_ok():
-                rates, thrust = zero, (0.0 if landed else self.config.airframe.hover_thrust)
-            elif sp.kind == "rates":
-                self._att_target_mask = 128
-                rates, thrust = sp.rates_flu_rad_s, sp.thrust_norm
-            elif sp.kind == "attitude":
-                self._att_target_mask = 0
-                self._q_sp = sp.q_enu_flu
-                rates = attitude_control(self.params, self.quad.state.q_enu_flu.tolist(), sp.q_enu_flu,
-                                         sp.rates_flu_rad_s)
-                thrust = sp.thrust_norm
-            else:
-                rates, thrust = self._posvel_control(self.quad.state, dt, sp.pos_enu_m, sp.vel_enu_m_s, sp.acc_enu_m_s2,
-                                                     sp.yaw_enu_rad, sp.yaw_rate_enu_rad_s)
-        elif self.mode == MODE_POSCTL and not (sticks := manual.position_mode_setpoint(
-                self._sticks, self.time_s, self._hold_yaw, self.params)).centred and (not landed or sticks.wants_takeoff):
-            # The pilot's sticks: velocity per deflected axis, the others held where they are.
-            st = self.quad.state
-            if self._hold_pos is None:
-                self._hold_pos = tuple(st.pos_enu_m.tolist())
-            vel = sticks.vel_enu_m_s
-            pos = tuple(math.nan if vel[i] == vel[i] else self._hold_pos[i] for i in range(3))
-            self._hold_pos = tuple(float(st.pos_enu_m[i]) if vel[i] == vel[i] else self._hold_pos[i] for i in range(3))
-            self._hold_yaw += sticks.yaw_rate_enu_rad_s * dt
-            rates, thrust = self._posvel_control(st, dt, pos, vel, nan3, self._hold_yaw, math.nan)
-            self._stick_hold_stale = True
-        elif landed and self.mode != MODE_TAKEOFF:
-            rates, thrust = zero, 0.0  # armed on the ground: motors at idle, no take-off
-        elif self.mode == MODE_TAKEOFF:
-            st = self.quad.state
-            target = (self._takeoff_xy[0], self._takeoff_xy[1], self.home_enu_m[2] + self._takeoff_alt_m)
-            vz_max = self.params["MPC_TKO_SPEED"]
-            rates, thrust = self._posvel_control(st, dt, target, nan3, nan3, self._hold_yaw, math.nan,
-                                                 vz_limits=(-vz_max, vz_max))
-            if abs(st.pos_enu_m[2] - target[2]) < 0.15 and abs(st.vel_enu_m_s[2]) < 0.3:
-                self._enter_mode(MODE_LOITER)
-        elif self.mode == MODE_LAND:
-            st = self.quad.state
-            hold = self._hold_point(st)
-            vz = -self.params["MPC_LAND_SPEED"]
-            if hold is not None:
-                pos, vel = (hold[0], hold[1], math.nan), (math.nan, math.nan, vz)
-            else:
-                pos, vel = nan3, (0.0, 0.0, vz)
-            rates, thrust = self._posvel_control(st, dt, pos, vel, nan3, self._hold_yaw, math.nan)
-        else:  # POSCTL and AUTO.LOITER: brake, then hold the point where it stopped
-            st = self.quad.state
-            if self._stick_hold_stale:   # sticks just centred: brake first, then latch the new hold point (PX4)
-                self._hold_pos = None
-                self._stick_hold_stale = False
-            hold = self._hold_point(st)
-            if hold is None:
-                rates, thrust = self._posvel_control(st, dt, nan3, zero, nan3, self._hold_yaw, math.nan)
-            else:
-                rates, thrust = self._posvel_control(st, dt, hold, nan3, nan3, self._hold_yaw, math.nan)
-        self._rates_sp_flu, self._thrust_sp = rates, thrust
-        return rates, thrust
-
-    def _hold_point(self, st) -> tuple[float, float, float] | None:
-        if self._hold_pos is None and float(np.linalg.norm(st.vel_enu_m_s)) < HOLD_LATCH_SPEED_M_S:
-            self._hold_pos = tuple(st.pos_enu_m.tolist())
-        return self._hold_pos
-
-    def _posvel_control(self, st, dt: float, pos_sp, vel_ff, acc_ff, yaw_sp: float, yaw_rate_sp: float,
-                        vz_limits: tuple[float, float] | None = None) -> tuple[tuple[float, float, float], float]:
-        """controllers.posvel_control on this autopilot's parameters, integrator and held yaw."""
-        out = posvel_control(self.params, self.config.airframe, st, dt, pos_sp, vel_ff, acc_ff, yaw_sp, yaw_rate_sp,
-                             self._vel_int, self._hold_yaw, vz_limits)
-        self._vel_int, self._hold_yaw = list(out.vel_int), out.hold_yaw_enu_rad
-        self._q_sp, self._att_target_mask = out.q_sp_enu_flu, 0
-        return out.rates_flu_rad_s, out.thrust_norm
-
-    # --- telemetry ---------------------------------------------------------------------------------------
-
-    def _make_streams(self) -> StreamSchedule:
-        r = self.config.sim.telemetry_rate_hz
-        m = mavlink
-        table = [
-            (m.MAVLINK_MSG_ID_HEARTBEAT, 1.0, lambda: messages.heartbeat(self.mode, self.armed, self.system_status)),
-            (m.MAVLINK_MSG_ID_ATTITUDE, 2.0 * r, lambda: messages.attitude(self._telemetry())),
-            (m.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, r, lambda: messages.attitude_quaternion(self._telemetry())),
-            (m.MAVLINK_MSG_ID_HIGHRES_IMU, r, self._highres_imu),
-            (m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, r,
-             lambda: messages.global_position_int(self._telemetry(), self.home_enu_m[2])),
-            (m.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0, lambda: messages.local_position_ned(self._telemetry())),
-            (m.MAVLINK_MSG_ID_ODOMETRY, 30.0, lambda: messages.odometry(self._telemetry())),
-            (m.MAVLINK_MSG_ID_TIMESYNC, 10.0, lambda: messages.timesync(self.time_s)),
-            (m.MAVLINK_MSG_ID_ALTITUDE, 10.0, lambda: messages.altitude(self._telemetry(), self.home_enu_m[2])),
-            (m.MAVLINK_MSG_ID_VFR_HUD, 10.0, lambda: messages.vfr_hud(self._telemetry(), self._thrust_sp)),
-            (m.MAVLINK_MSG_ID_ATTITUDE_TARGET, 10.0, lambda: messages.attitude_target(
-                self._telemetry().boot_ms, self._att_target_mask, self._q_sp, self._rates_sp_flu, self._thrust_sp)),
-            (m.MAVLINK_MSG_ID_SYS_STATUS, 5.0, lambda: messages.sys_status(*self._battery())),
-            (m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0, lambda: messages.extended_sys_state(self.landed_state)),
-            (m.MAVLINK_MSG_ID_HOME_POSITION, 0.5,
-             lambda: messages.home_position(self.home_enu_m, self.home_yaw_enu_rad)),
-            (m.MAVLINK_MSG_ID_BATTERY_STATUS, 0.5,
-             lambda: messages.battery_status(*self._battery(), self._battery_used_mah)),
-            (m.MAVLINK_MSG_ID_MISSION_CURRENT, 1.0, self.mission.mission_current),
-        ]
-        return StreamSchedule(table, self._steps_per_tick * self._pdt)
-
-    def _send_due(self) -> None:
-        """Send the streams that are due on this tick (StreamSchedule's grid)."""
-        for s in self._streams.due(self.time_s):
-            self._send(s.build())
-
-    def _telemetry(self) -> TelemetryView:
-        """messages.telemetry_view of the current state, once per physics state (every message of a tick shares it)."""
-        st = self.quad.state
-        if self._telem is None or self._telem_state is not st:
-            self._telem = telemetry_view(st, self.time_s)
-            self._telem_state = st
-        return self._telem
-
-    def _highres_imu(self):
-        t = self._telemetry()
-        return messages.highres_imu(t, self._rng.normal(0.0, 1.0, 6).tolist())
-
-    def _battery(self) -> tuple[float, float, float]:
-        sim = self.config.sim
-        return messages.battery(sim.battery_cells, sim.battery_capacity_mah, self._battery_used_mah, self.quad.thrust_n)
 
 
 # The mission protocol's messages -> MissionServer (each returns the replies for the sender).
