@@ -118,3 +118,22 @@ def test_info_into_a_closed_pipe_is_quiet(log):
     proc.stdout.close()
     err = proc.stderr.read().decode()
     assert proc.wait(60) != 0 and "Traceback" not in err, err
+
+
+@pytest.mark.parametrize("command", ["info", "export"])
+def test_a_fifo_or_folder_as_the_log_is_refused_without_waiting(tmp_path, command):
+    fifo = tmp_path / "flight.mcap"
+    os.mkfifo(fifo)
+    for path in (fifo, tmp_path):
+        _refused(_cli(command, str(path), cwd=tmp_path), str(path), "not a regular file")
+
+
+def test_log_info_escapes_control_characters_from_the_log(tmp_path):
+    from mavrl_deploy.clock import ManualClock
+    from mavrl_deploy.flightlog.writer import FlightLogWriter
+
+    path = tmp_path / "hostile.mcap"
+    FlightLogWriter(path, ManualClock(0.0), metadata={"name": "drone\x1b[2J\x07"}, threaded=False).close()
+    res = _cli("info", str(path), cwd=tmp_path)
+    assert res.returncode == 0 and "\x1b" not in res.stdout and "\x07" not in res.stdout, repr(res.stdout)
+    assert "name=drone\\x1b[2J\\x07" in res.stdout, res.stdout

@@ -32,6 +32,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 _IMAGE_TOPICS = ("/depth", "/depth/input", "/reconstruction")
 
 
+def _printable(text) -> str:
+    """A log's own strings as a terminal shows them harmlessly: control characters escaped, not sent raw."""
+    import unicodedata
+
+    return "".join(c if unicodedata.category(c) not in ("Cc", "Cf", "Zl", "Zp") else repr(c)[1:-1]
+                   for c in str(text))
+
+
 def _open(path: str):
     from mavrl_deploy.flightlog.format import FlightLogError
     from mavrl_deploy.flightlog.reader import FlightLogReader
@@ -60,9 +68,10 @@ def _info(args: argparse.Namespace) -> int:
     print(f"{s.path}: {s.size_bytes} bytes, {sum(s.topics.values())} messages over {s.duration_s:.2f} s "
           f"({'complete' if s.complete else 'INCOMPLETE'})")
     for name, meta in s.metadata.items():
-        print(f"  metadata {name}: " + ", ".join(f"{k}={v}" for k, v in sorted(meta.items())))
+        print(f"  metadata {_printable(name)}: " + ", ".join(f"{_printable(k)}={_printable(v)}"
+                                                         for k, v in sorted(meta.items())))
     for topic in sorted(s.topics):
-        print(f"  {topic:22s} {s.topics[topic]:8d}")
+        print(f"  {_printable(topic):22s} {s.topics[topic]:8d}")
     for problem in s.problems:
         print(f"  problem: {problem}")
     return 0

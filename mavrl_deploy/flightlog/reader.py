@@ -7,6 +7,7 @@ import json
 import math
 import mmap
 import os
+import stat
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -75,10 +76,17 @@ class FlightLogReader:
         self.path = Path(path)
         self.strict = strict
         try:
-            self._fd = open(self.path, "rb")  # noqa: SIM115 - closed in close()
+            # O_NONBLOCK: a FIFO given as the log must be refused below, not wait for a writer forever.
+            fd = os.open(self.path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
         except OSError as exc:
             raise FlightLogError(f"{self.path}: cannot open the flight log: {exc.strerror or exc}") from exc
-        self.size = os.fstat(self._fd.fileno()).st_size
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            os.close(fd)
+            raise FlightLogError(f"{self.path}: not a regular file (a folder, FIFO or device); expected an MCAP flight log")
+        os.set_blocking(fd, True)
+        self._fd = os.fdopen(fd, "rb")  # noqa: SIM115 - closed in close()
+        self.size = st.st_size
         if self.size == 0:
             self._fd.close()
             raise FlightLogError(f"{self.path}: empty file (0 bytes); expected an MCAP flight log")
