@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mavrl_deploy import frames
 from mavrl_deploy.clock import Clock
 from mavrl_deploy.config import MavlinkConfig
-from mavrl_deploy.mavlink.commands import FORCE_ARM_MAGIC, IN_PROGRESS_TIMEOUTS, LATE_TEXT_S, PendingCommand
+from mavrl_deploy.mavlink import setpoints
+from mavrl_deploy.mavlink.commands import FORCE_ARM_MAGIC, IN_PROGRESS_TIMEOUTS, LATE_TEXT_S, PendingCommand, resolve_commands
 from mavrl_deploy.mavlink.dialects import ArduPilotDialect, Px4Dialect, make_dialect
 from mavrl_deploy.mavlink.errors import HeartbeatTimeout, MavlinkError
 from mavrl_deploy.mavlink.mission import HomeGlobal, MissionDownload, MissionError
@@ -411,76 +411,37 @@ class MavlinkLink:
         On ArduPilot in climb-rate mode the thrust field carries `climb_rate_m_s` (the vertical
         velocity the caller wants, ENU up +); None holds altitude. Returns False (and sends nothing)
         for a non-finite command."""
-        rates = np.asarray(cmd.rates_frd_rad_s, dtype=float)
-        if rates.shape != (3,) or not np.all(np.isfinite(rates)) or not math.isfinite(cmd.thrust_norm):
-            self.stats.nonfinite_setpoints += 1
-            return False
-        thrust = self.dialect.thrust_field(cmd.thrust_norm, climb_rate_m_s)
-        return self._send(lambda: self._conn.mav.set_attitude_target_send(
-            self._time_boot_ms(), self.cfg.target_system, self.cfg.target_component,
-            mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0],
-            float(rates[0]), float(rates[1]), float(rates[2]), thrust))
+        f = setpoints.rate_target(cmd)
+        return self._send_attitude_target(f, cmd.thrust_norm, climb_rate_m_s)
 
     def send_attitude_thrust(self, q_enu_flu: np.ndarray, thrust_norm: float,
                              climb_rate_m_s: float | None = None) -> bool:
         """SET_ATTITUDE_TARGET, type_mask 7 (ignore the body rates): an attitude target (body FLU -> world
         ENU, sent as FRD -> NED) + thrust, with `climb_rate_m_s` as in send_rate_thrust(). Returns False (and
         sends nothing) for a non-finite or non-unit quaternion or a non-finite thrust."""
-        q = np.asarray(q_enu_flu, dtype=float)
-        if (q.shape != (4,) or not np.all(np.isfinite(q)) or abs(float(np.linalg.norm(q)) - 1.0) > 1e-3
-                or not math.isfinite(thrust_norm)):
+        return self._send_attitude_target(setpoints.attitude_target(q_enu_flu, thrust_norm), thrust_norm, climb_rate_m_s)
+
+    def _send_attitude_target(self, f: setpoints.AttitudeTargetFields | None, thrust_norm: float,
+                              climb_rate_m_s: float | None) -> bool:
+        if f is None:
             self.stats.nonfinite_setpoints += 1
             return False
-        q_ned_frd = frames.quat_flu_enu_to_frd_ned(q)
         thrust = self.dialect.thrust_field(thrust_norm, climb_rate_m_s)
-        m = mavlink
-        mask = (m.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE | m.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
-                | m.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE)
         return self._send(lambda: self._conn.mav.set_attitude_target_send(
-            self._time_boot_ms(), self.cfg.target_system, self.cfg.target_component, mask,
-            [float(x) for x in q_ned_frd], 0.0, 0.0, 0.0, thrust))
+            self._time_boot_ms(), self.cfg.target_system, self.cfg.target_component, f.type_mask, f.q_ned_frd,
+            *f.rates_frd_rad_s, thrust))
 
     def send_position_target(self, pos_enu_m=None, vel_enu_m_s=None, accel_enu_m_s2=None,
                              yaw_enu_rad: float | None = None, yaw_rate_enu_rad_s: float | None = None) -> bool:
         """SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED) from ENU values; what is None is
         ignored via type_mask. Returns False (nothing sent) if a given value is not finite."""
-        m = mavlink
-        mask = 0
-        fields = []
-        for value, ignore in ((pos_enu_m, m.POSITION_TARGET_TYPEMASK_X_IGNORE | m.POSITION_TARGET_TYPEMASK_Y_IGNORE
-                               | m.POSITION_TARGET_TYPEMASK_Z_IGNORE),
-                              (vel_enu_m_s, m.POSITION_TARGET_TYPEMASK_VX_IGNORE | m.POSITION_TARGET_TYPEMASK_VY_IGNORE
-                               | m.POSITION_TARGET_TYPEMASK_VZ_IGNORE),
-                              (accel_enu_m_s2, m.POSITION_TARGET_TYPEMASK_AX_IGNORE | m.POSITION_TARGET_TYPEMASK_AY_IGNORE
-                               | m.POSITION_TARGET_TYPEMASK_AZ_IGNORE)):
-            if value is None:
-                mask |= ignore
-                fields.extend([0.0, 0.0, 0.0])
-                continue
-            v = np.asarray(value, dtype=float)
-            if v.shape != (3,) or not np.all(np.isfinite(v)):
-                self.stats.nonfinite_setpoints += 1
-                return False
-            fields.extend(float(x) for x in frames.enu_to_ned(v))
-        if yaw_enu_rad is None:
-            mask |= m.POSITION_TARGET_TYPEMASK_YAW_IGNORE
-            yaw = 0.0
-        elif math.isfinite(yaw_enu_rad):
-            yaw = frames.yaw_enu_to_ned(yaw_enu_rad)
-        else:
-            self.stats.nonfinite_setpoints += 1
-            return False
-        if yaw_rate_enu_rad_s is None:
-            mask |= m.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
-            yaw_rate = 0.0
-        elif math.isfinite(yaw_rate_enu_rad_s):
-            yaw_rate = float(frames.enu_to_ned(np.array([0.0, 0.0, yaw_rate_enu_rad_s]))[2])  # CCW up -> CW down
-        else:
+        f = setpoints.position_target(pos_enu_m, vel_enu_m_s, accel_enu_m_s2, yaw_enu_rad, yaw_rate_enu_rad_s)
+        if f is None:
             self.stats.nonfinite_setpoints += 1
             return False
         return self._send(lambda: self._conn.mav.set_position_target_local_ned_send(
-            self._time_boot_ms(), self.cfg.target_system, self.cfg.target_component, m.MAV_FRAME_LOCAL_NED, mask,
-            *fields, yaw, yaw_rate))
+            self._time_boot_ms(), self.cfg.target_system, self.cfg.target_component, mavlink.MAV_FRAME_LOCAL_NED,
+            f.type_mask, *f.values_ned, f.yaw_ned_rad, f.yaw_rate_ned_rad_s))
 
     # -- internals ---------------------------------------------------------------------------------
 
@@ -551,35 +512,8 @@ class MavlinkLink:
             self.cfg.target_system, self.cfg.target_component, pending.command, confirmation, *pending.params))
 
     def _resolve_commands(self, now: float) -> None:
-        acks = self._parser.acks
-        while acks:
-            _, ack = acks.popleft()
-            # COMMAND_ACK carries no sequence number: several in flight with one command id (a batch of
-            # SET_MESSAGE_INTERVAL) are answered in order, so the oldest one takes the ACK.
-            for pending in self._pending:
-                if pending.command == ack.command and not pending.done:
-                    pending.result = int(ack.result)
-                    if ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
-                        pending.last_sent_t_s = now   # the autopilot is working on it: restart the wait
-                    elif ack.result != mavlink.MAV_RESULT_ACCEPTED:
-                        pending.text = self._recent_text(pending.first_sent_t_s)
-                    break
-        for pending in self._pending:
-            if pending.done or now - pending.last_sent_t_s < self.cfg.command_timeout_s:
-                continue
-            if pending.result == mavlink.MAV_RESULT_IN_PROGRESS:
-                # Long-running commands report progress; give up only after a long silence.
-                if now - pending.last_sent_t_s > IN_PROGRESS_TIMEOUTS * self.cfg.command_timeout_s:
-                    pending.timed_out = True
-                continue
-            if pending.attempts > self.cfg.command_retries:
-                pending.timed_out = True
-                continue
-            # MAVLink command protocol: a resend increments `confirmation`.
-            self._send_command_long(pending, confirmation=pending.attempts)
-            pending.attempts += 1
-            pending.last_sent_t_s = now
-        self._pending = [c for c in self._pending if not c.done]
+        self._pending = resolve_commands(self._pending, self._parser.acks, now, self.cfg.command_timeout_s,
+                                         self.cfg.command_retries, self._send_command_long, self._recent_text)
 
     def _recent_text(self, since_t_s: float) -> str:
         texts = [text for t, severity, text in self._parser.statustexts if t >= since_t_s - 0.5 and severity <= 4]
