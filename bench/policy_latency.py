@@ -52,7 +52,7 @@ def _ort_ticks(policy, seq, n: int, cursor: list[int], out: list[float]) -> None
 def _torch_ticks(modules, seq, n: int, cursor: list[int], state: list, out: list[float]) -> None:
     import torch
 
-    from mavrl_deploy.learning.export import torch_reference_step
+    from mavrl_deploy.learning.onnx_graphs import torch_reference_step
 
     vae, memory, actor, scale = modules
     depth, x = seq
@@ -105,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from mavrl_deploy.config import PolicyConfig
     from mavrl_deploy.learning.checkpoint import load_checkpoint, make_random_checkpoint
-    from mavrl_deploy.learning.export import export_model, parity_sequences
+    from mavrl_deploy.learning.export import export_model
+    from mavrl_deploy.learning.parity import parity_sequences
     from mavrl_deploy.policy import OnnxPolicy
 
     torch.set_num_threads(1)

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from mavrl_deploy.learning.encoder_stem import space_to_depth_stem, stem_matches
-from mavrl_deploy.learning.export import EncoderGraph, export_graph
+from mavrl_deploy.learning.onnx_graphs import EncoderGraph, export_graph
 from mavrl_deploy.learning.vae import VAE
 
 

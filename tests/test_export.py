@@ -12,11 +12,14 @@ import torch
 
 from mavrl_deploy.config import PolicyConfig
 from mavrl_deploy.depth import DEFAULT_SPEC
-from mavrl_deploy.learning import export as export_mod
+from mavrl_deploy.learning import parity as export_mod
 from mavrl_deploy.learning.actor_critic import DeterministicActor
 from mavrl_deploy.learning.checkpoint import load_checkpoint, make_random_checkpoint, save_checkpoint
-from mavrl_deploy.learning.export import OPSET, ExportError, ExportParityError, export_model, parity_sequences
+from mavrl_deploy.learning.export import export_model
+from mavrl_deploy.learning.export_errors import ExportError, ExportParityError
 from mavrl_deploy.learning.memory import MemoryLSTM
+from mavrl_deploy.learning.onnx_graphs import OPSET
+from mavrl_deploy.learning.parity import parity_sequences
 from mavrl_deploy.learning.vae import VAE
 from mavrl_deploy.manifest import MANIFEST_FILE, config_sha256, read_manifest, sha256_file, verify_model_dir
 from mavrl_deploy.policy import OnnxPolicy

@@ -54,7 +54,8 @@ def test_export_refuses_a_checkpoint_with_nan_policy_weights(tmp_path):
     import torch
 
     from mavrl_deploy.learning.checkpoint import load_checkpoint, make_random_checkpoint, save_checkpoint
-    from mavrl_deploy.learning.export import ExportParityError, export_model
+    from mavrl_deploy.learning.export import export_model
+    from mavrl_deploy.learning.export_errors import ExportParityError
 
     vae, memory, actor, _ = load_checkpoint(make_random_checkpoint(tmp_path / "random", seed=0))
     with torch.no_grad():

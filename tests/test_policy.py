@@ -17,14 +17,8 @@ import torch
 from mavrl_deploy.config import PACKAGE_ROOT, PolicyConfig
 from mavrl_deploy.learning.actor_critic import DeterministicActor
 from mavrl_deploy.learning.checkpoint import load_checkpoint, make_random_checkpoint
-from mavrl_deploy.learning.export import (
-    EncoderGraph,
-    PolicyGraph,
-    StepGraph,
-    export_graph,
-    export_model,
-    torch_reference_step,
-)
+from mavrl_deploy.learning.export import export_model
+from mavrl_deploy.learning.onnx_graphs import EncoderGraph, PolicyGraph, StepGraph, export_graph, torch_reference_step
 from mavrl_deploy.manifest import (
     MANIFEST_FILE,
     ManifestError,

@@ -32,7 +32,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.learning.checkpoint import CheckpointError
-    from mavrl_deploy.learning.export import ExportError, export_model
+    from mavrl_deploy.learning.export import export_model
+    from mavrl_deploy.learning.export_errors import ExportError
     from mavrl_deploy.manifest import ManifestError
 
     if args.sequences < 1 or args.steps < 1:

@@ -82,7 +82,8 @@ def run_finetune(logs: list[str | Path], model_dir: str | Path, out_dir: str | P
     of the fused step.onnx; export_steps: held-out ticks per parity sequence.
     """
     from mavrl_deploy.depth import DepthPreprocessSpec, camera_pose, relevel_depth
-    from mavrl_deploy.learning.export import ExportError, export_model
+    from mavrl_deploy.learning.export import export_model
+    from mavrl_deploy.learning.export_errors import ExportError
     from mavrl_deploy.manifest import ManifestError, sha256_file, verify_model_dir
 
     t_start = time.monotonic()
