@@ -8,7 +8,8 @@ Worlds are seeded forests (Poisson radius 4-5 m, world seed = --seed + mission i
 
 Figures (one `name=value` line each, also in bench/results/soak.json):
 - soak_missions: missions flown in the time; soak_arrived: of those, arrived at the goal;
-- soak_failsafes: supervisor events that are failsafes (depth_stale, geofence, brake_timeout, ... see FAILSAFES);
+- soak_failsafes: supervisor events of severity failsafe or error (depth_stale, geofence, brake_timeout, ...:
+  safety.FAILSAFE_TABLE);
 - soak_deadline_misses: control deadlines missed: the loop's overruns (real time only: in lockstep the loop
   sleeps on the sim clock and cannot be late) plus the MPC's wall-clock solve deadline (mpc.solve_deadline_ms),
   which binds in both modes; soak_loop_overruns / soak_mpc_deadline_misses give the two parts;
@@ -48,10 +49,6 @@ sys.path.insert(0, str(REPO_ROOT))
 RESULTS = REPO_ROOT / "bench" / "results" / "soak.json"
 # --small-camera: the D435i 848x480 field of view at 1/16 of the pixels (as tests/test_flight.py's SMALL_CAMERA).
 SMALL_CAMERA = {"width_px": 212, "height_px": 120, "fx_px": 106.0, "fy_px": 106.0, "cx_px": 106.0, "cy_px": 60.0}
-# Supervisor event codes that mean a failsafe acted (mavrl_deploy/safety.py and flight.py).
-FAILSAFES = frozenset({"depth_stale", "depth_invalid", "telemetry_stale", "mode_changed", "disarmed", "low_battery",
-                       "geofence", "nonfinite_mpc", "mpc_failing", "nonfinite_policy", "brake_timeout", "estimator_reset",
-                       "takeoff_timeout", "mission_timeout", "supervisor_error", "loop_starved", "log_stopped"})
 
 
 def rss_mb() -> float:
@@ -97,6 +94,7 @@ def run_soak(minutes: float, *, cfg=None, model_dir: str | Path = "models/defaul
     from mavrl_deploy.config import load_sim_config
     from mavrl_deploy.dryrun import dry_run, fly_lockstep, load_policy_and_mpc, summarize
     from mavrl_deploy.flightlog.reader import FlightLogReader
+    from mavrl_deploy.records import Severity
 
     cfg = cfg or load_sim_config()
     policy, mpc = load_policy_and_mpc(cfg, model_dir)
@@ -136,9 +134,9 @@ def run_soak(minutes: float, *, cfg=None, model_dir: str | Path = "models/defaul
             read, complete = int(sum(summary.topics.values())), summary.complete
             written = stats.written if stats is not None else read
             m = Mission(i, world_seed, outcome, result.phase.value, wall,
-                        sum(e.code in FAILSAFES for e in result.events), int(result.stats["overruns"]),
+                        sum(e.code.severity >= Severity.FAILSAFE for e in result.events), int(result.stats.overruns),
                         int(mpc.counters.get("deadline", 0)) - deadline_before, int(written), read,
-                        int(stats.dropped) if stats is not None else int(result.stats.get("log_dropped", 0)),
+                        int(stats.dropped) if stats is not None else int(result.stats.log_dropped),
                         complete, rss_mb())
             done.append(m)
             if i + 1 == warmup:

@@ -34,8 +34,9 @@ import numpy as np
 
 from mavrl_deploy.clock import MonotonicClock
 from mavrl_deploy.config import PACKAGE_ROOT, DroneConfig
-from mavrl_deploy.flight import FlightLoop, FlightResult
+from mavrl_deploy.flight import FlightLoop, FlightResult, build_stack
 from mavrl_deploy.model_location import model_metadata
+from mavrl_deploy.records import EventCode
 
 # The sim process needs a few seconds to import, build its camera child and compile (cached) the ray caster.
 SIM_START_TIMEOUT_S = 90.0
@@ -178,8 +179,8 @@ def summarize(result: FlightResult, world, goal_enu_m, radius_m: float, crashed:
 
     ev = {e.code: e for e in result.events}
     t, p, v = result.trajectory_t_s, result.trajectory_pos_enu_m, result.trajectory_vel_enu_m_s
-    t_avoid = next((e.t_s for e in result.events if e.code == "takeoff_done"), math.nan)
-    t_goal = ev["goal_reached"].t_s if "goal_reached" in ev else math.nan
+    t_avoid = next((e.t_s for e in result.events if e.code == EventCode.TAKEOFF_DONE), math.nan)
+    t_goal = ev[EventCode.GOAL_REACHED].t_s if EventCode.GOAL_REACHED in ev else math.nan
     left_avoid = (e.t_s for e in result.events if e.is_transition and e.from_phase.value == "avoid")
     t_end_avoid = t_goal if math.isfinite(t_goal) else next(left_avoid, t[-1] if len(t) else math.nan)
     sel = (t >= t_avoid) & (t <= t_end_avoid) if math.isfinite(t_avoid) else np.zeros(len(t), bool)
@@ -195,14 +196,15 @@ def summarize(result: FlightResult, world, goal_enu_m, radius_m: float, crashed:
     collided = crashed or clearance < radius_m
     codes = [e.code for e in result.events]
     failsafe = next((e.code for e in result.events if e.is_transition and e.to_phase.value in ("brake", "released")
-                     or (e.is_transition and e.to_phase.value == "land" and e.code not in ("hover_done", "stopped"))), None)
+                     or (e.is_transition and e.to_phase.value == "land"
+                         and e.code not in (EventCode.HOVER_DONE, EventCode.STOPPED))), None)
     if collided:
         outcome = "crashed" if crashed else "collision"
-    elif "goal_reached" in ev:
+    elif EventCode.GOAL_REACHED in ev:
         outcome = "arrived"
     elif result.phase.value == "aborted":
         outcome = f"aborted:{codes[-1] if codes else 'unknown'}"
-    elif "mission_timeout" in ev:
+    elif EventCode.MISSION_TIMEOUT in ev:
         outcome = "timeout"
     else:
         outcome = f"failsafe:{failsafe}" if failsafe else f"ended:{result.phase.value}"
@@ -213,10 +215,10 @@ def summarize(result: FlightResult, world, goal_enu_m, radius_m: float, crashed:
         path_length_m=path, mean_speed_m_s=path / duration if duration and duration > 0 else math.nan,
         max_speed_m_s=float(speeds[sel].max()) if sel.any() else (float(speeds.max()) if len(speeds) else math.nan),
         min_clearance_m=clearance, final_goal_distance_m=final_d,
-        tick_ms_p50=st["tick_ms_p50"], tick_ms_p99=st["tick_ms_p99"], avoid_tick_ms_p99=st["avoid_tick_ms_p99"],
-        avoid_tick_cpu_ms_p99=st.get("avoid_tick_cpu_ms_p99", math.nan),
-        overruns=st["overruns"], overrun_ms_max=st["overrun_ms_max"], mpc_fallbacks=st["mpc_fallbacks"],
-        policy_failures=st["policy_failures"], events=tuple(str(e) for e in result.events),
+        tick_ms_p50=st.tick_ms_p50, tick_ms_p99=st.tick_ms_p99, avoid_tick_ms_p99=st.avoid_tick_ms_p99,
+        avoid_tick_cpu_ms_p99=st.avoid_tick_cpu_ms_p99,
+        overruns=st.overruns, overrun_ms_max=st.overrun_ms_max, mpc_fallbacks=st.mpc_fallbacks,
+        policy_failures=st.policy_failures, events=tuple(str(e) for e in result.events),
         motor_saturation_pct=float(motor_saturation_pct))
 
 
@@ -338,12 +340,13 @@ class LockstepFlight:
 def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str | Path, *,
                  hooks: tuple[Callable[[FlightLoop, object, float], None], ...] = (), max_sim_s: float = 120.0,
                  settle_s: float = SETTLE_S, depth_source_factory=None, notifier=None, start_yaw_enu_rad: float = 0.0,
-                 log_kind: str = "lockstep") -> LockstepFlight:
+                 log_kind: str = "lockstep", clock_factory: Callable[[object], LockstepClock] | None = None) -> LockstepFlight:
     """Fly one mission in lockstep over real UDP; `hooks(loop, sim, t_s)` run after every sim step.
 
     After the loop ends, the sim keeps running `settle_s` more (nobody commanding), so the caller sees
     where the vehicle settles (hovering in the autopilot's failsafe mode, or landed). The sim is closed.
-    start_yaw_enu_rad: the sim drone boots with this heading (0 = facing east); log_kind: the log's metadata kind.
+    start_yaw_enu_rad: the sim drone boots with this heading (0 = facing east); log_kind: the log's metadata kind;
+    depth_source_factory(sim) / clock_factory(sim): another camera or clock over the sim (fault injection).
     """
     from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
@@ -353,12 +356,13 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
     port = free_udp_port()
     sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=("127.0.0.1", port), start_yaw_enu_rad=start_yaw_enu_rad)
     try:
-        clock = LockstepClock(sim)
+        clock = LockstepClock(sim) if clock_factory is None else clock_factory(sim)
         link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{port}"), clock)
         depth = LockstepDepthSource(sim) if depth_source_factory is None else depth_source_factory(sim)
         writer = FlightLogWriter(log_path, clock, cfg.logging, metadata={"kind": log_kind, "config": cfg.name,
                                                                           **_model_metadata(policy)})
-        loop = FlightLoop(cfg, link, depth, policy, mpc, writer, clock, goal_enu_m, notifier=notifier)
+        loop = build_stack(cfg, link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer, clock=clock,
+                           goal_enu_m=goal_enu_m, notifier=notifier)
         for hook in hooks:
             clock.hooks.append(lambda t, h=hook: h(loop, sim, t))
         result = loop.run(max_duration_s=max_sim_s)
@@ -434,7 +438,8 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
                                  metadata={"kind": "dry-run", "config": cfg.name, "world_seed": str(world.seed),
                                            "goal_enu_m": json.dumps(goal.tolist()),
                                            **_model_metadata(policy)})
-        loop = FlightLoop(cfg, link, depth, policy, mpc, writer, clock, goal, notifier=notifier)
+        loop = build_stack(cfg, link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer, clock=clock,
+                           goal_enu_m=goal, notifier=notifier)
         previous = signal.getsignal(signal.SIGTERM) if _main_thread() else None
         if previous is not None:
             signal.signal(signal.SIGTERM, lambda *_: loop.request_abort("SIGTERM"))
@@ -453,11 +458,11 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
     plot_trajectory(world, result, goal, plot_path,
                     title=f"dry run, world seed {world.seed} (Poisson r = {world.poisson_radius_m:.1f} m): {summary.outcome}")
     summary_path = out / "summary.json"
-    summary_path.write_text(json.dumps({**summary.as_dict(), "stats": result.stats}, indent=2, default=str))
+    summary_path.write_text(json.dumps({**summary.as_dict(), "stats": result.stats.as_dict()}, indent=2, default=str))
     for line in summary.lines():
         print_fn(line)
     print_fn(f"log {log_path}, plot {plot_path}, summary {summary_path}")
-    if "loop_starved" in result.event_codes():
+    if EventCode.LOOP_STARVED in result.event_codes():
         print_fn("this machine could not run the loop in real time beside the sim (loop_starved above): "
                  "`mavrl dry-run --lockstep` flies the same loop with the sim stepping while the loop waits")
     return DryRunOutput(summary, result, log_path, plot_path, summary_path, sim_log)
@@ -490,7 +495,7 @@ def dry_run_lockstep(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m
     plot_path, summary_path = out / "trajectory.png", out / "summary.json"
     plot_trajectory(world, f.result, goal, plot_path,
                     title=f"{title}, world seed {world.seed} (Poisson r = {world.poisson_radius_m:.1f} m): {summary.outcome}")
-    summary_path.write_text(json.dumps({**summary.as_dict(), "stats": f.result.stats}, indent=2, default=str))
+    summary_path.write_text(json.dumps({**summary.as_dict(), "stats": f.result.stats.as_dict()}, indent=2, default=str))
     for line in summary.lines():
         print_fn(line)
     print_fn(f"log {f.log_path}, plot {plot_path}, summary {summary_path}")

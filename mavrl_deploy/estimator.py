@@ -27,13 +27,13 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from mavrl_deploy import frames
 from mavrl_deploy.config import EstimatorConfig
+from mavrl_deploy.records import StateEstimate  # the estimator's output record; estimator.StateEstimate stays importable
 
 # Chi-square gate for the 6-D (position + velocity) innovation, p = 1e-4.
 GATE_CHI2_6DOF = 27.86
@@ -49,27 +49,6 @@ class EstimatorNotReady(RuntimeError):
 
 _NO_STD = np.full(3, np.nan)
 _NO_STD.setflags(write=False)
-
-
-@dataclass(frozen=True)
-class StateEstimate:
-    """The estimated state at `t_s` (flight clock), world ENU / body FLU."""
-
-    t_s: float
-    pos_enu_m: np.ndarray           # (3,)
-    vel_enu_m_s: np.ndarray         # (3,)
-    accel_enu_m_s2: np.ndarray      # (3,) zero in the cv model
-    q_enu_flu: np.ndarray           # (4,) w, x, y, z
-    rates_flu_rad_s: np.ndarray     # (3,)
-    pos_std_m: np.ndarray           # (3,) 1-sigma from the filter covariance (NaN: not asked for)
-    vel_std_m_s: np.ndarray         # (3,)
-    pos_age_s: float                # t_s minus the newest position measurement used (< 0: looked back)
-    att_age_s: float                # t_s minus the attitude sample used
-    clamped: bool                   # the request was further than max_predict_s from any data
-
-    @property
-    def yaw_enu_rad(self) -> float:
-        return float(frames.yaw_from_quat_enu_flu(self.q_enu_flu))
 
 
 def integrate_attitude(q_enu_flu: np.ndarray, rates_flu_rad_s: np.ndarray, dt_s: float) -> np.ndarray:

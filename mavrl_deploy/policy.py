@@ -280,6 +280,11 @@ class OnnxPolicy:
                                    f"got {x.shape}")
         return x.reshape(1, self._x_dim)
 
+    @property
+    def frame_encoder(self):  # -> Callable[[np.ndarray], np.ndarray]
+        """`encode`, for the flight loop's depth worker to run on each frame as it arrives (then step_encoded)."""
+        return self.encode
+
     def encode(self, depth_u8: np.ndarray) -> np.ndarray:
         """The encoder alone: depth (256,256) uint8 -> z_vae (64,) float32, the VAE mean; the memory is untouched.
 

@@ -1,38 +1,21 @@
-"""The flight supervisor as pure logic: telemetry, depth age, network/MPC health and time in; a phase and what to command out.
+"""The flight supervisor as pure logic: telemetry, depth, network/MPC/loop health and time in; a phase and what to command out.
 
 Phases (nominal): preflight -> arm -> takeoff -> avoid -> goal_reached -> hover -> land -> done.
-Failsafes, checked every step in this order (the first that fires wins):
-
-| fault                                         | reaction                                             |
-|-----------------------------------------------|------------------------------------------------------|
-| telemetry older than telemetry_stale_s        | RELEASED: stop commanding; the autopilot's own       |
-|                                               | offboard-loss failsafe takes over (PX4 COM_OF_LOSS_T)|
-| mode switched away from OFFBOARD / GUIDED     | RELEASED at once: the pilot (or a failsafe) has it   |
-| disarmed while we command                     | RELEASED                                             |
-| battery below battery_low_v / _pct for        | LAND                                                 |
-| battery_low_hold_s                            |                                                      |
-| geofence breach (radius, max alt; min alt     | BRAKE, then LAND once stopped                        |
-| while avoiding)                               |                                                      |
-| non-finite MPC output, or the MPC solver      | BRAKE with the autopilot's position control, LAND    |
-| failing tick after tick (`mpc_problem`)       | after brake_timeout_s                                |
-| depth frame unusable (avoid): not uint16 z16  | BRAKE; resume after brake_recover_s of good frames,  |
-| of its intrinsics' size, empty, intrinsics    | LAND after brake_timeout_s (and no take-off: a       |
-| not finite or not the configured [camera]'s,  | preflight check)                                     |
-| or fewer than depth_min_valid_fraction pixels |                                                      |
-| in range                                      |                                                      |
-| non-finite policy output (avoid)              | BRAKE                                                |
-| the autopilot's local frame jumped (an EKF    | everything held in that frame (goal, fence origin,   |
-| reset: `frame_shift_enu_m`)                   | hold points) moves with it; BRAKE in avoid/take-off, |
-|                                               | resume after brake_recover_s                         |
-| depth older than depth_stale_s (avoid)        | BRAKE; resume after brake_recover_s of health,       |
-|                                               | LAND after brake_timeout_s                           |
+`FAILSAFE_TABLE` below is the complete list of reasons the vehicle brakes, holds, lands or is released, one row per
+`EventCode`, in the order the airborne step checks them (the first that fires wins): telemetry, mode, arming,
+an abort (the operator's, or a loop starved for longer than starve_land_s), battery, geofence, an EKF reset, the
+faults of the networks, the MPC and the camera. The avoid phase's per-tick overrides (`telemetry_late`,
+`loop_starved`) change what one tick flies without a phase change; the directive carries their code as
+`reason`. docs/faults.md holds the same table (a test keeps them equal) with the fault-injection tests behind it.
 
 Every phase change is a `SupervisorEvent` with a machine-readable code and a sentence of reason;
-failing preflight checks are events too (from_phase == to_phase). `step()` never raises on any
-input and never leaves ALLOWED_TRANSITIONS; RELEASED, DONE and ABORTED are final.
+failing preflight checks are events too (from_phase == to_phase), and so are the loop's own notes
+(`note()`: loop_starved, loop_recovered, log_stopped). `step()` never raises on any input and never
+leaves ALLOWED_TRANSITIONS; RELEASED, DONE and ABORTED are final.
 
-The supervisor decides *what* to command (`Directive`); flight.py decides *how* (MPC, position
-target, or the autopilot's land mode) and feeds back the result (`command_error`).
+The supervisor decides *what* to command (`Directive`); the flight loop (flight/loop.py) decides *how* (MPC,
+position target, or the autopilot's land mode) and feeds back the result (`command_error`) and the health it
+measures (flight/guards.py: depth verdict, MPC failure streak, starvation).
 """
 
 from __future__ import annotations
@@ -43,26 +26,104 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mavrl_deploy.config import FlightConfig, SafetyConfig
+from mavrl_deploy.config import CameraConfig, FlightConfig, SafetyConfig
+from mavrl_deploy.depth import ground_in_range
+from mavrl_deploy.records import (  # Phase, EventCode, SupervisorEvent: the supervisor's vocabulary, from here too
+    CameraIntrinsics,
+    DepthFrame,
+    EventCode,
+    Phase,
+    SupervisorEvent,
+    Telemetry,
+)
 
 # MAV_STATE values that mean the autopilot itself is in trouble (MAVLink common.xml).
 _MAV_STATE_CRITICAL_OR_WORSE = (5, 6, 7, 8)
 # EXTENDED_SYS_STATE.landed_state values (MAV_LANDED_STATE).
 _ON_GROUND, _UNDEFINED = 1, 0
+# Telemetry older than this (several LOCAL_POSITION_NED periods) makes the avoid phase brake on the
+# autopilot's position controller until telemetry_stale_s releases (or the telemetry is fresh again).
+TELEMETRY_LATE_S = 0.15
+# The MPC solver failing this many ticks in a row (its fallback flew them; deadline misses are the loop's load,
+# not the solver, and do not count): `mpc_failing`, braking on position control.
+MPC_FAIL_TICKS = 50
+# Brake and hold altitudes stay this far above the geofence floor (safety.geofence_min_alt_m).
+FLOOR_MARGIN_M = 0.5
 
 
-class Phase(str, enum.Enum):
-    PREFLIGHT = "preflight"
-    ARM = "arm"
-    TAKEOFF = "takeoff"
-    AVOID = "avoid"
-    GOAL_REACHED = "goal_reached"
-    HOVER = "hover"
-    BRAKE = "brake"
-    LAND = "land"
-    DONE = "done"            # landed and disarmed
-    RELEASED = "released"    # we stopped commanding; the pilot or the autopilot's failsafe has the vehicle
-    ABORTED = "aborted"      # never took off (preflight or arming failed, or abort requested on the ground)
+@dataclass(frozen=True)
+class Failsafe:
+    """One row of the failsafe table: an event code, what raises it, and what the vehicle does."""
+
+    code: EventCode
+    when: str
+    reaction: str
+
+
+FAILSAFE_TABLE: tuple[Failsafe, ...] = (
+    Failsafe(EventCode.TELEMETRY_STALE, "telemetry older than `safety.telemetry_stale_s` (in flight; while arming)",
+             "RELEASED: stop commanding, the autopilot's offboard-loss failsafe takes over (PX4 COM_OF_LOSS_T); "
+             "ABORTED while arming"),
+    Failsafe(EventCode.TELEMETRY_LATE, f"avoid: telemetry older than {TELEMETRY_LATE_S} s, or no state estimate",
+             "this tick brakes on the autopilot's own estimate (zero velocity, no position); the policy keeps its "
+             "schedule; no event (per tick)"),
+    Failsafe(EventCode.MODE_CHANGED, "the mode switched away from OFFBOARD / GUIDED (in LAND: from the land mode)",
+             "RELEASED at once: the pilot or an autopilot failsafe has it"),
+    Failsafe(EventCode.DISARMED, "disarmed while we command (not in LAND)", "RELEASED"),
+    Failsafe(EventCode.LANDED, "disarmed in LAND", "DONE"),
+    Failsafe(EventCode.ABORT_REQUESTED, "SIGTERM / SIGINT / the operator, the mission's time limit, or the loop "
+             "starved for longer than `flight.starve_land_s` (\"loop starved for ...\")",
+             "in flight LAND; on the ground ABORTED"),
+    Failsafe(EventCode.LOW_BATTERY, "battery below `safety.battery_low_v` / `_pct` for `battery_low_hold_s`", "LAND"),
+    Failsafe(EventCode.GEOFENCE, "radius, ceiling, or (avoiding) floor breached", "BRAKE, then LAND once stopped"),
+    Failsafe(EventCode.ESTIMATOR_RESET, "the autopilot's local frame jumped (an EKF reset)",
+             "goal, fence origin and hold points move with it; BRAKE in avoid / take-off, resume after "
+             "`brake_recover_s`; a note in other phases"),
+    Failsafe(EventCode.NONFINITE_MPC, "a non-finite MPC command (avoid, take-off)",
+             "BRAKE on the autopilot's position control; LAND after `brake_timeout_s`"),
+    Failsafe(EventCode.MPC_FAILING, f"the MPC solver failed {MPC_FAIL_TICKS} ticks in a row (its fallback flew them; "
+             "deadline misses do not count)", "latched: BRAKE on position control, LAND after `brake_timeout_s`"),
+    Failsafe(EventCode.DEPTH_INVALID, "avoid: the newest frame is not uint16 z16 of its intrinsics' size, or fewer than "
+             "`safety.depth_min_valid_fraction` pixels in range while the view holds ground in range (nose up in "
+             "open space no data is the truth)", "BRAKE; resume after `brake_recover_s` of good frames, LAND after "
+             "`brake_timeout_s`; on the ground the preflight check `depth_valid` fails"),
+    Failsafe(EventCode.NONFINITE_POLICY, "avoid: a non-finite policy output (actor or encoder)",
+             "BRAKE; the policy is stepped on while braking; resume or LAND as above"),
+    Failsafe(EventCode.DEPTH_STALE, "avoid: the newest usable depth older than `safety.depth_stale_s`",
+             "BRAKE; resume after `brake_recover_s` of health, LAND after `brake_timeout_s`"),
+    Failsafe(EventCode.BRAKE_TIMEOUT, "still faulty (or, after a fence breach, still moving) after `brake_timeout_s`",
+             "LAND"),
+    Failsafe(EventCode.RECOVERED, "healthy again for `brake_recover_s` while braking", "back to AVOID or TAKEOFF"),
+    Failsafe(EventCode.STOPPED, "stopped (below `brake_speed_m_s`) at the goal, or after a fence breach",
+             "HOVER; LAND after a fence breach"),
+    Failsafe(EventCode.LOOP_STARVED, "`flight.starve_overruns` deadline misses in `starve_window_s`, or one tick "
+             "`starve_stall_s` late (a note)", "avoid: no policy, no MPC; brake on position control, then hold "
+             "where stopped (above the floor margin)"),
+    Failsafe(EventCode.LOOP_RECOVERED, "fewer than half the misses in every window for `starve_recover_s` (a note)",
+             "the LSTM memory and MPC warm start reset, the policy flies again"),
+    Failsafe(EventCode.LOG_STOPPED, "the flight log stopped (disk full, I/O error) (a note)", "none: the flight goes on"),
+    Failsafe(EventCode.TAKEOFF_TIMEOUT, "mission altitude not reached in `safety.takeoff_timeout_s`", "LAND"),
+    Failsafe(EventCode.MISSION_TIMEOUT, "goal not reached in `flight.mission_timeout_s`", "HOVER, then LAND"),
+    Failsafe(EventCode.SUPERVISOR_ERROR, "the supervisor itself raised", "RELEASED in flight, ABORTED on the ground"),
+    Failsafe(EventCode.PREFLIGHT_FAILED, "a preflight check fails (a note, when the failing set changes)",
+             "stays on the ground"),
+    Failsafe(EventCode.PREFLIGHT_TIMEOUT, "preflight not passed in `safety.preflight_timeout_s`", "ABORTED"),
+    Failsafe(EventCode.PREFLIGHT_OK, "every preflight check passes (and start requested)", "ARM"),
+    Failsafe(EventCode.COMMAND_REJECTED, "the autopilot refused the companion mode or arming (after retries)",
+             "ABORTED on the ground"),
+    Failsafe(EventCode.ARM_TIMEOUT, "not armed in the companion mode in `safety.arm_timeout_s`", "ABORTED"),
+    Failsafe(EventCode.ARMED, "armed in the companion mode", "TAKEOFF"),
+    Failsafe(EventCode.TAKEOFF_DONE, "within `safety.takeoff_tolerance_m` of the mission altitude", "AVOID"),
+    Failsafe(EventCode.GOAL_REACHED, "within `flight.goal_tolerance_m` of the goal", "GOAL_REACHED: brake and hold"),
+    Failsafe(EventCode.HOVER_DONE, "hovered `safety.hover_s`", "LAND"),
+)
+
+
+def failsafe_table_markdown() -> str:
+    """FAILSAFE_TABLE as the markdown table docs/faults.md holds."""
+    rows = ["| code | severity | when | reaction |", "|---|---|---|---|"]
+    rows += [f"| `{f.code}` | {f.code.severity.name.lower()} | {f.when} | {f.reaction} |" for f in FAILSAFE_TABLE]
+    return "\n".join(rows) + "\n"
 
 
 TERMINAL = frozenset({Phase.DONE, Phase.RELEASED, Phase.ABORTED})
@@ -95,6 +156,10 @@ class Action(str, enum.Enum):
     HOLD = "hold"          # hover at target_pos_enu_m
     LAND = "land"          # switch the autopilot to its land mode; stop streaming once it is accepted
     RELEASE = "release"    # stop sending setpoints now
+    BRAKE_IN_PLACE = "brake_in_place"  # avoid phase, no fresh state: zero velocity on the autopilot's own estimate
+    #                                    (no position, no yaw); the policy keeps its schedule
+    STARVED_HOLD = "starved_hold"      # avoid phase, the loop starved: brake on position control, then hold where
+    #                                    stopped; neither the policy nor the MPC runs
 
 
 @dataclass(frozen=True)
@@ -105,41 +170,31 @@ class Directive:
     goal_enu_m: np.ndarray | None = None
     position_control: bool = False      # the MPC is unhealthy: fly TAKEOFF/BRAKE/HOLD with the autopilot's
     #                                     position controller (SET_POSITION_TARGET_LOCAL_NED) instead
+    floor_enu_m: float | None = None    # BRAKE / HOLD / STARVED_HOLD: no altitude target below this (ENU z)
+    probe_policy: bool = False          # BRAKE / HOLD: keep stepping the policy at its rate (to see it healthy)
+    reason: EventCode | None = None     # why an avoid-phase tick does not fly the policy (BRAKE_IN_PLACE, STARVED_HOLD)
 
 
 @dataclass(frozen=True)
 class SupervisorInputs:
-    """One tick's view. `telemetry` is a mavlink.telemetry.Telemetry (or None before the first heartbeat);
-    `depth_t_s` the exposure stamp of the newest depth frame (flight clock); `command_error` says
-    why the autopilot refused a mode or arming command the flight loop sent for Action.ARM."""
+    """One tick's view. `telemetry` is None before the first heartbeat; `depth_t_s` the exposure stamp of
+    the newest depth frame (flight clock); `command_error` says why the autopilot refused a mode or arming
+    command the flight loop sent for Action.ARM. The flight loop's guards (flight/guards.py) measure the rest."""
 
     now_s: float
-    telemetry: object | None
+    telemetry: Telemetry | None
     depth_t_s: float | None = None
     policy_ok: bool = True
     mpc_ok: bool = True
     command_error: str | None = None
     depth_problem: str | None = None     # why the newest depth frame cannot be flown on (depth_frame_problem)
     frame_shift_enu_m: np.ndarray | None = None   # the autopilot's local frame moved by this since the last step
-    mpc_problem: str | None = None        # the MPC solver keeps failing (the flight loop flew its fallback so far)
     #                                               (an EKF reset: estimator.Estimator.pop_reset_jump)
-
-
-@dataclass(frozen=True)
-class SupervisorEvent:
-    t_s: float
-    from_phase: Phase
-    to_phase: Phase
-    code: str               # machine-readable: "depth_stale", "geofence", "mode_changed", ...
-    reason: str             # one sentence with the numbers
-
-    @property
-    def is_transition(self) -> bool:
-        return self.from_phase != self.to_phase
-
-    def __str__(self) -> str:
-        arrow = f"{self.from_phase.value} -> {self.to_phase.value}" if self.is_transition else self.from_phase.value
-        return f"[{self.t_s:.3f}] {arrow}: {self.code}: {self.reason}"
+    mpc_problem: str | None = None        # the MPC solver keeps failing (the flight loop flew its fallback so far)
+    mpc_fail_streak: int = 0              # MPC solver failures in a row (its fallback flew them), deadlines apart
+    mpc_fail_reason: str = ""             # the last one's reason
+    estimate_ok: bool = True              # the estimator has a state at now_s
+    starved_since_s: float | None = None  # the loop has been starved of CPU since then (None: it is not)
 
 
 @dataclass(frozen=True)
@@ -214,7 +269,7 @@ def depth_frame_problem(frame, depth_min_m: float, depth_max_m: float, min_valid
     all zeros (unplugged emitter, blinded, firmware fault) or only out-of-range values (a covered lens) would
     look like open space; a working D435i near the ground always sees some ground within range.
     """
-    d = getattr(frame, "depth_mm", None)
+    d = getattr(frame, "depth_mm", None)       # any object may arrive from a camera driver: checked here
     seq = getattr(frame, "seq", "?")
     if not isinstance(d, np.ndarray):
         return f"frame {seq}: depth_mm is a {type(d).__name__}, not an image"
@@ -253,6 +308,26 @@ def depth_frame_problem(frame, depth_min_m: float, depth_max_m: float, min_valid
     return None
 
 
+def depth_verdict(frame: DepthFrame, phase: Phase, telemetry: Telemetry | None, camera: CameraConfig,
+                  safety: SafetyConfig, expected: CameraIntrinsics | None = None,
+                  scales: tuple[int, ...] = (1,)) -> str | None:
+    """Why a newly arrived frame cannot be flown on in `phase`, or None: the supervisor's `depth_problem` input.
+    expected / scales: the configured camera's intrinsics and decimation factors (depth_frame_problem).
+
+    On the ground, climbing and landing an empty view is normal (a camera a few cm above flat ground sees
+    nothing in range): only the frame's format is checked there; its content while the policy flies (and
+    brakes, to see it healthy again). No data is the truth, not a fault, when the view holds no ground to see:
+    nose up in open space the ground leaves the range (the geometry is asked only about a frame short of
+    valid pixels: most frames are not)."""
+    frac = safety.depth_min_valid_fraction if phase in (Phase.AVOID, Phase.BRAKE) else 0.0
+    problem = depth_frame_problem(frame, camera.depth_min_m, camera.depth_max_m, frac, expected, scales)
+    if problem is not None and frac > 0.0 and telemetry is not None \
+            and depth_frame_problem(frame, camera.depth_min_m, camera.depth_max_m, 0.0, expected, scales) is None \
+            and not ground_in_range(telemetry.pos_enu_m, telemetry.q_enu_flu, camera):
+        return None
+    return problem
+
+
 # --- preflight --------------------------------------------------------------------------------------
 
 
@@ -280,7 +355,7 @@ def preflight_checks(inp: SupervisorInputs, safety: SafetyConfig, flight: Flight
     add("autopilot_health", tm.system_status not in _MAV_STATE_CRITICAL_OR_WORSE,
         f"system_status {tm.system_status}")
     add("on_ground", int(tm.landed_state) in (_ON_GROUND, _UNDEFINED), f"landed_state {_name(tm.landed_state)}")
-    add("disarmed", not tm.armed, "disarmed" if not tm.armed else "already armed: someone else is flying it")
+    add(EventCode.DISARMED, not tm.armed, "disarmed" if not tm.armed else "already armed: someone else is flying it")
     v, pct = tm.battery_v, tm.battery_pct
     if math.isnan(v) and math.isnan(pct):
         add("battery", False, "battery unknown (no SYS_STATUS voltage or charge)")
@@ -343,6 +418,7 @@ class Supervisor:
         self._brake_stopped_at: np.ndarray | None = None
         self._brake_clear_since: float | None = None
         self._frame_reset: str | None = None
+        self._mpc_problem: str | None = None        # latched: a solver that failed MPC_FAIL_TICKS in a row
 
     # -- commands from outside ---------------------------------------------------------------------
 
@@ -359,6 +435,13 @@ class Supervisor:
         """Where the vehicle stood when the preflight passed: the geofence centre and altitude zero."""
         return self._origin
 
+    def note(self, t_s: float, code: EventCode, reason: str) -> SupervisorEvent:
+        """An event the flight loop raises outside a step (loop_starved, loop_recovered, log_stopped): in the
+        journal of events as a note, the phase unchanged."""
+        ev = SupervisorEvent(t_s, self.phase, self.phase, code, reason)
+        self.events.append(ev)
+        return ev
+
     # -- the step ----------------------------------------------------------------------------------
 
     def step(self, inp: SupervisorInputs) -> SupervisorOutput:
@@ -366,6 +449,7 @@ class Supervisor:
         self._now = float(inp.now_s)
         try:
             self._shift_frame(inp.frame_shift_enu_m)
+            self._take_loop_health(inp)
             if self.phase == Phase.PREFLIGHT:
                 self._step_preflight(inp)
             elif self.phase == Phase.ARM:
@@ -374,16 +458,38 @@ class Supervisor:
                 self._step_airborne(inp)
         except Exception as exc:  # a supervisor bug must not kill the loop: hand the vehicle to the autopilot
             to = Phase.ABORTED if self.phase in (Phase.PREFLIGHT, Phase.ARM) else Phase.RELEASED
-            self._event(to, "supervisor_error", f"internal error {type(exc).__name__}: {exc}; stopped commanding")
+            self._event(to, EventCode.SUPERVISOR_ERROR, f"internal error {type(exc).__name__}: {exc}; stopped commanding")
             self.phase = to
         return SupervisorOutput(self.phase, self._directive(inp), tuple(self._step_events))
 
-    def _event(self, to_phase: Phase, code: str, reason: str) -> None:
+    def _take_loop_health(self, inp: SupervisorInputs) -> None:
+        """The loop's own failings become supervisor state: a solver that keeps failing is latched (the vehicle
+        brakes, then lands: it never flies the MPC again), and a loop starved for longer than starve_land_s
+        lands as an abort would (an operator's abort reason, when there is one, stays first)."""
+        if self._mpc_problem is None and inp.mpc_fail_streak >= MPC_FAIL_TICKS:
+            self._mpc_problem = (f"the MPC solver failed {inp.mpc_fail_streak} ticks in a row "
+                                 f"(last: {inp.mpc_fail_reason})")
+        since = inp.starved_since_s
+        if since is not None and self._abort_reason is None and self.phase in COMMANDING \
+                and self._now - since > self.flight.starve_land_s:
+            self._abort_reason = f"loop starved for {self._now - since:.1f} s (limit {self.flight.starve_land_s:g} s)"
+
+    def _mpc_failing(self, inp: SupervisorInputs) -> str | None:
+        return inp.mpc_problem if inp.mpc_problem is not None else self._mpc_problem
+
+    def _floor_enu_m(self) -> float | None:
+        """No brake or hold altitude below FLOOR_MARGIN_M above the geofence floor: the supervisor brakes at the
+        altitude where the fault found the vehicle, which after a floor breach is the floor."""
+        if self._origin is None:
+            return None
+        return float(self._origin[2]) + self.safety.geofence_min_alt_m + FLOOR_MARGIN_M
+
+    def _event(self, to_phase: Phase, code: EventCode, reason: str) -> None:
         ev = SupervisorEvent(self._now, self.phase, to_phase, code, reason)
         self.events.append(ev)
         self._step_events.append(ev)
 
-    def _go(self, to_phase: Phase, code: str, reason: str) -> None:
+    def _go(self, to_phase: Phase, code: EventCode, reason: str) -> None:
         if (self.phase, to_phase) not in ALLOWED_TRANSITIONS:
             raise AssertionError(f"supervisor bug: {self.phase.value} -> {to_phase.value} is not an allowed transition")
         self._event(to_phase, code, reason)
@@ -392,7 +498,7 @@ class Supervisor:
 
     def _step_preflight(self, inp: SupervisorInputs) -> None:
         if self._abort_reason is not None:
-            self._go(Phase.ABORTED, "abort_requested", f"{self._abort_reason} before take-off")
+            self._go(Phase.ABORTED, EventCode.ABORT_REQUESTED, f"{self._abort_reason} before take-off")
             return
         checks = preflight_checks(inp, self.safety, self.flight, self.goal_enu_m)
         self.last_checks = checks
@@ -400,35 +506,36 @@ class Supervisor:
         if failing != self._preflight_failing:
             self._preflight_failing = failing
             if failing:
-                self._event(Phase.PREFLIGHT, "preflight_failed",
+                self._event(Phase.PREFLIGHT, EventCode.PREFLIGHT_FAILED,
                             "; ".join(f"{c.name}: {c.detail}" for c in checks if not c.ok))
             else:
-                self._event(Phase.PREFLIGHT, "preflight_ok", "all preflight checks pass")
+                self._event(Phase.PREFLIGHT, EventCode.PREFLIGHT_OK, "all preflight checks pass")
         tm = inp.telemetry
         if not failing and self._start_requested:
             self._origin = _frozen(tm.pos_enu_m)
             self._yaw = float(tm.yaw_enu_rad)
-            self._go(Phase.ARM, "preflight_ok", f"preflight passed at ENU {np.round(self._origin, 2).tolist()}; arming")
+            self._go(Phase.ARM, EventCode.PREFLIGHT_OK, f"preflight passed at ENU {np.round(self._origin, 2).tolist()}; arming")
         elif self._now - self._phase_t0 > self.safety.preflight_timeout_s:
             detail = "; ".join(f"{c.name}: {c.detail}" for c in checks if not c.ok) or "start was never requested"
-            self._go(Phase.ABORTED, "preflight_timeout",
+            self._go(Phase.ABORTED, EventCode.PREFLIGHT_TIMEOUT,
                      f"preflight did not pass within {self.safety.preflight_timeout_s} s ({detail})")
 
     def _step_arm(self, inp: SupervisorInputs) -> None:
         tm = inp.telemetry
         if self._abort_reason is not None:
-            self._go(Phase.ABORTED, "abort_requested", f"{self._abort_reason} while arming")
+            self._go(Phase.ABORTED, EventCode.ABORT_REQUESTED, f"{self._abort_reason} while arming")
         elif inp.command_error:
-            self._go(Phase.ABORTED, "command_rejected", f"the autopilot refused: {inp.command_error}")
+            self._go(Phase.ABORTED, EventCode.COMMAND_REJECTED, f"the autopilot refused: {inp.command_error}")
         elif tm is None or tm.age_s(self._now) > self.safety.telemetry_stale_s:
             age = math.inf if tm is None else tm.age_s(self._now)
-            self._go(Phase.ABORTED, "telemetry_stale", f"no telemetry for {age:.2f} s while arming")
+            self._go(Phase.ABORTED, EventCode.TELEMETRY_STALE, f"no telemetry for {age:.2f} s while arming")
         elif tm.armed and tm.mode.is_companion:
             self._takeoff_target = _frozen(self._origin + np.array([0.0, 0.0, self.flight.mission_altitude_m]))
-            self._go(Phase.TAKEOFF, "armed", f"armed in {tm.mode.name}; climbing to "
+            self._go(Phase.TAKEOFF, EventCode.ARMED, f"armed in {tm.mode.name}; climbing to "
                      f"{self.flight.mission_altitude_m} m")
         elif self._now - self._phase_t0 > self.safety.arm_timeout_s:
-            self._go(Phase.ABORTED, "arm_timeout", f"not armed in the companion mode within {self.safety.arm_timeout_s} s "
+            self._go(Phase.ABORTED, EventCode.ARM_TIMEOUT,
+                     f"not armed in the companion mode within {self.safety.arm_timeout_s} s "
                      f"(armed={tm.armed}, mode {tm.mode.name})")
 
     def _step_airborne(self, inp: SupervisorInputs) -> None:
@@ -437,25 +544,26 @@ class Supervisor:
         # 1. telemetry: without it we cannot fly; the autopilot's offboard-loss failsafe can.
         age = math.inf if tm is None else tm.age_s(self._now)
         if age > s.telemetry_stale_s:
-            self._go(Phase.RELEASED, "telemetry_stale", f"no telemetry for {age:.2f} s (limit {s.telemetry_stale_s} s): "
+            self._go(Phase.RELEASED, EventCode.TELEMETRY_STALE, f"no telemetry for {age:.2f} s (limit {s.telemetry_stale_s} s): "
                      "stopped commanding, the autopilot's own failsafe takes over")
             return
         # 2. the mode: a pilot switch (or an autopilot failsafe) ends our authority at once.
         allowed = tm.mode.is_companion or (self.phase == Phase.LAND and tm.mode.is_land)
         if not allowed:
-            self._go(Phase.RELEASED, "mode_changed", f"the autopilot is in {tm.mode.name}, no longer in the companion "
+            self._go(Phase.RELEASED, EventCode.MODE_CHANGED, f"the autopilot is in {tm.mode.name}, no longer in the companion "
                      "mode: the pilot or a failsafe took over; stopped commanding")
             return
         if not tm.armed:
             if self.phase == Phase.LAND:
-                self._go(Phase.DONE, "landed", f"landed and disarmed ({_name(tm.landed_state)})")
+                self._go(Phase.DONE, EventCode.LANDED, f"landed and disarmed ({_name(tm.landed_state)})")
             else:
-                self._go(Phase.RELEASED, "disarmed", f"the vehicle disarmed during {self.phase.value}; stopped commanding")
+                self._go(Phase.RELEASED, EventCode.DISARMED,
+                         f"the vehicle disarmed during {self.phase.value}; stopped commanding")
             return
         if self.phase == Phase.LAND:
             return
         if self._abort_reason is not None:
-            self._go(Phase.LAND, "abort_requested", f"{self._abort_reason}: landing")
+            self._go(Phase.LAND, EventCode.ABORT_REQUESTED, f"{self._abort_reason}: landing")
             return
         # 3. battery, debounced: voltage sags under load.
         low = self._battery_low(tm)
@@ -464,20 +572,20 @@ class Supervisor:
         else:
             self._battery_low_since = self._now if self._battery_low_since is None else self._battery_low_since
             if self._now - self._battery_low_since >= s.battery_low_hold_s:
-                self._go(Phase.LAND, "low_battery", f"{low} for {self._now - self._battery_low_since:.1f} s: landing")
+                self._go(Phase.LAND, EventCode.LOW_BATTERY, f"{low} for {self._now - self._battery_low_since:.1f} s: landing")
                 return
         # 4. geofence: brake, then land.
         breach = self._geofence_breach(tm)
         if breach and not (self.phase == Phase.BRAKE and self._brake_then_land):
-            self._enter_brake(tm, "geofence", f"geofence: {breach}; braking, then landing", then_land=True)
+            self._enter_brake(tm, EventCode.GEOFENCE, f"geofence: {breach}; braking, then landing", then_land=True)
             return
         # 5. the autopilot's estimator reset its frame: the state we fly on just restarted; stop, then resume.
         reset, self._frame_reset = self._frame_reset, None
         if reset is not None:
             if self.phase in (Phase.AVOID, Phase.TAKEOFF):
-                self._enter_brake(tm, "estimator_reset", f"{reset}; braking until the estimate settles", then_land=False)
+                self._enter_brake(tm, EventCode.ESTIMATOR_RESET, f"{reset}; braking until the estimate settles", then_land=False)
                 return
-            self._event(self.phase, "estimator_reset", reset)
+            self._event(self.phase, EventCode.ESTIMATOR_RESET, reset)
         # 6-7. faults of the networks and the camera.
         if self.phase in (Phase.AVOID, Phase.TAKEOFF):
             faults = self._faults(inp, self.phase)
@@ -493,32 +601,32 @@ class Supervisor:
         err = abs(float(tm.pos_enu_m[2] - self._takeoff_target[2]))
         if err < self.safety.takeoff_tolerance_m:
             self._avoid_t0 = self._now
-            self._go(Phase.AVOID, "takeoff_done", f"at {tm.pos_enu_m[2] - self._origin[2]:.2f} m above the origin; "
+            self._go(Phase.AVOID, EventCode.TAKEOFF_DONE, f"at {tm.pos_enu_m[2] - self._origin[2]:.2f} m above the origin; "
                      "the policy flies")
         elif self._now - self._phase_t0 > self.safety.takeoff_timeout_s:
-            self._go(Phase.LAND, "takeoff_timeout", f"mission altitude not reached within {self.safety.takeoff_timeout_s} s "
-                     f"({err:.2f} m short); landing")
+            self._go(Phase.LAND, EventCode.TAKEOFF_TIMEOUT,
+                     f"mission altitude not reached within {self.safety.takeoff_timeout_s} s ({err:.2f} m short); landing")
 
     def _nominal_avoid(self, inp: SupervisorInputs, tm) -> None:
         d = float(np.linalg.norm(self.goal_enu_m[:2] - tm.pos_enu_m[:2]))
         if d < self.flight.goal_tolerance_m:
             self._set_hold(tm)
-            self._go(Phase.GOAL_REACHED, "goal_reached", f"{d:.2f} m from the goal (tolerance "
+            self._go(Phase.GOAL_REACHED, EventCode.GOAL_REACHED, f"{d:.2f} m from the goal (tolerance "
                      f"{self.flight.goal_tolerance_m} m); braking")
         elif self._avoid_t0 is not None and self._now - self._avoid_t0 > self.flight.mission_timeout_s:
             self._set_hold(tm)
-            self._go(Phase.HOVER, "mission_timeout", f"goal not reached within {self.flight.mission_timeout_s} s "
+            self._go(Phase.HOVER, EventCode.MISSION_TIMEOUT, f"goal not reached within {self.flight.mission_timeout_s} s "
                      f"({d:.1f} m away); hovering, then landing")
 
     def _nominal_goal_reached(self, inp: SupervisorInputs, tm) -> None:
         speed = float(np.linalg.norm(tm.vel_enu_m_s[:2]))
         if speed < self.safety.brake_speed_m_s:
             self._set_hold(tm)
-            self._go(Phase.HOVER, "stopped", f"stopped at the goal ({speed:.2f} m/s); hovering {self.safety.hover_s} s")
+            self._go(Phase.HOVER, EventCode.STOPPED, f"stopped at the goal ({speed:.2f} m/s); hovering {self.safety.hover_s} s")
 
     def _nominal_hover(self, inp: SupervisorInputs, tm) -> None:
         if self._now - self._phase_t0 >= self.safety.hover_s:
-            self._go(Phase.LAND, "hover_done", f"hovered {self.safety.hover_s} s; landing")
+            self._go(Phase.LAND, EventCode.HOVER_DONE, f"hovered {self.safety.hover_s} s; landing")
 
     def _nominal_brake(self, inp: SupervisorInputs, tm) -> None:
         s = self.safety
@@ -527,19 +635,19 @@ class Supervisor:
             self._brake_stopped_at = _frozen([tm.pos_enu_m[0], tm.pos_enu_m[1], self._brake_entry[2]])
         if self._brake_then_land:
             if self._brake_stopped_at is not None:
-                self._go(Phase.LAND, "stopped", f"stopped ({speed:.2f} m/s) after the geofence breach; landing")
+                self._go(Phase.LAND, EventCode.STOPPED, f"stopped ({speed:.2f} m/s) after the geofence breach; landing")
             elif self._now - self._phase_t0 > s.brake_timeout_s:
-                self._go(Phase.LAND, "brake_timeout", f"still at {speed:.2f} m/s after {s.brake_timeout_s} s; landing")
+                self._go(Phase.LAND, EventCode.BRAKE_TIMEOUT, f"still at {speed:.2f} m/s after {s.brake_timeout_s} s; landing")
             return
         faults = self._faults(inp, self._brake_resume)
         if faults:
             self._brake_clear_since = None
             if self._now - self._phase_t0 > s.brake_timeout_s:
-                self._go(Phase.LAND, "brake_timeout", f"{faults[0][1]} for more than {s.brake_timeout_s} s; landing")
+                self._go(Phase.LAND, EventCode.BRAKE_TIMEOUT, f"{faults[0][1]} for more than {s.brake_timeout_s} s; landing")
             return
         self._brake_clear_since = self._now if self._brake_clear_since is None else self._brake_clear_since
         if self._now - self._brake_clear_since >= s.brake_recover_s:
-            self._go(self._brake_resume, "recovered", f"healthy again for {s.brake_recover_s} s; "
+            self._go(self._brake_resume, EventCode.RECOVERED, f"healthy again for {s.brake_recover_s} s; "
                      f"resuming {self._brake_resume.value}")
 
     # -- helpers -----------------------------------------------------------------------------------
@@ -561,28 +669,29 @@ class Supervisor:
                              f"({float(np.linalg.norm(d)):.2f} m, an EKF reset); goal, fence origin and hold points "
                              "moved with it")
         if self.phase in (Phase.PREFLIGHT, Phase.ARM, Phase.LAND) or self.phase in TERMINAL:
-            self._event(self.phase, "estimator_reset", self._frame_reset)
+            self._event(self.phase, EventCode.ESTIMATOR_RESET, self._frame_reset)
             self._frame_reset = None
 
-    def _faults(self, inp: SupervisorInputs, phase: Phase) -> list[tuple[str, str]]:
+    def _faults(self, inp: SupervisorInputs, phase: Phase) -> list[tuple[EventCode, str]]:
         """What stops `phase` (AVOID or TAKEOFF) from continuing, most severe first."""
         out = []
         if not inp.mpc_ok:
-            out.append(("nonfinite_mpc", "the MPC output is not finite; braking with the autopilot's position control"))
-        if inp.mpc_problem is not None:
-            out.append(("mpc_failing", f"{inp.mpc_problem}; braking with the autopilot's position control"))
+            out.append((EventCode.NONFINITE_MPC, "the MPC output is not finite; braking with the autopilot's position control"))
+        mpc_problem = self._mpc_failing(inp)
+        if mpc_problem is not None:
+            out.append((EventCode.MPC_FAILING, f"{mpc_problem}; braking with the autopilot's position control"))
         if phase == Phase.AVOID:
             if inp.depth_problem is not None:
-                out.append(("depth_invalid", f"the depth frame is unusable ({inp.depth_problem}); braking"))
+                out.append((EventCode.DEPTH_INVALID, f"the depth frame is unusable ({inp.depth_problem}); braking"))
             if not inp.policy_ok:
-                out.append(("nonfinite_policy", "the policy output is not finite; braking"))
+                out.append((EventCode.NONFINITE_POLICY, "the policy output is not finite; braking"))
             depth_age = math.inf if inp.depth_t_s is None else self._now - inp.depth_t_s
             if depth_age > self.safety.depth_stale_s:
-                out.append(("depth_stale", f"no depth frame for {depth_age:.2f} s (limit {self.safety.depth_stale_s} s); "
+                out.append((EventCode.DEPTH_STALE, f"no depth frame for {depth_age:.2f} s (limit {self.safety.depth_stale_s} s); "
                             "braking to hover"))
         return out
 
-    def _enter_brake(self, tm, code: str, reason: str, then_land: bool) -> None:
+    def _enter_brake(self, tm, code: EventCode, reason: str, then_land: bool) -> None:
         if self.phase != Phase.BRAKE:
             self._brake_resume = self.phase if self.phase in (Phase.AVOID, Phase.TAKEOFF) else Phase.AVOID
             self._brake_entry = _frozen(tm.pos_enu_m)
@@ -621,20 +730,34 @@ class Supervisor:
         return None
 
     def _directive(self, inp: SupervisorInputs) -> Directive:
-        pc = not inp.mpc_ok or inp.mpc_problem is not None
+        pc = not inp.mpc_ok or self._mpc_failing(inp) is not None
         ph = self.phase
         if ph == Phase.ARM:
             return Directive(Action.ARM)
         if ph == Phase.TAKEOFF:
             return Directive(Action.TAKEOFF, self._takeoff_target, self._yaw, position_control=pc)
         if ph == Phase.AVOID:
+            if inp.starved_since_s is not None:
+                # MPC setpoints are only safe from a live loop (PX4 flies the last one until COM_OF_LOSS_T):
+                # the autopilot's position controller stays sane at any setpoint rate.
+                return Directive(Action.STARVED_HOLD, floor_enu_m=self._floor_enu_m(), reason=EventCode.LOOP_STARVED)
+            tm = inp.telemetry
+            if not inp.estimate_ok or tm is None or tm.age_s(self._now) > TELEMETRY_LATE_S:
+                # Flying rates on an extrapolated state flips the vehicle within half a second, and PX4 keeps
+                # executing the last setpoint for COM_OF_LOSS_T after we stop: brake on the autopilot's estimate.
+                return Directive(Action.BRAKE_IN_PLACE, reason=EventCode.TELEMETRY_LATE)
             return Directive(Action.POLICY, goal_enu_m=self.goal_enu_m, position_control=pc)
+        floor = self._floor_enu_m()
         if ph == Phase.BRAKE:
+            # braking from a fault of the policy's inputs: keep stepping it, so that it can be seen healthy again
+            probe = self._brake_resume == Phase.AVOID
             if self._brake_stopped_at is None:
-                return Directive(Action.BRAKE, self._brake_entry, self._hold_yaw, position_control=pc)
-            return Directive(Action.HOLD, self._brake_stopped_at, self._hold_yaw, position_control=pc)
+                return Directive(Action.BRAKE, self._brake_entry, self._hold_yaw, position_control=pc,
+                                 floor_enu_m=floor, probe_policy=probe)
+            return Directive(Action.HOLD, self._brake_stopped_at, self._hold_yaw, position_control=pc,
+                             floor_enu_m=floor, probe_policy=probe)
         if ph in (Phase.GOAL_REACHED, Phase.HOVER):
-            return Directive(Action.HOLD, self._hold_pos, self._hold_yaw, position_control=pc)
+            return Directive(Action.HOLD, self._hold_pos, self._hold_yaw, position_control=pc, floor_enu_m=floor)
         if ph == Phase.LAND:
             return Directive(Action.LAND)
         if ph in (Phase.RELEASED, Phase.ABORTED):

@@ -48,7 +48,8 @@ class FreezableDepth:
         pass
 
 
-def fly_with_fault(cfg, world, model_dir, tmp_path, inject, *, ahead_m=15.0, depth_factory=None, max_sim_s=60.0):
+def fly_with_fault(cfg, world, model_dir, tmp_path, inject, *, ahead_m=15.0, depth_factory=None, max_sim_s=60.0,
+                   clock_factory=None):
     """Fly, calling inject(loop, sim, t) once per tick from INJECT_AFTER_S into the avoid phase."""
     from mavrl_deploy.dryrun import fly_lockstep
 
@@ -62,7 +63,8 @@ def fly_with_fault(cfg, world, model_dir, tmp_path, inject, *, ahead_m=15.0, dep
             inject(loop, sim, t)
 
     return fly_lockstep(cfg, world, mission_goal(world, cfg, ahead_m), policy, mpc, tmp_path / "flight.mcap",
-                        hooks=(hook,), max_sim_s=max_sim_s, depth_source_factory=depth_factory)
+                        hooks=(hook,), max_sim_s=max_sim_s, depth_source_factory=depth_factory,
+                        clock_factory=clock_factory)
 
 
 def assert_safe_end(f, expect: str) -> None:

@@ -214,7 +214,7 @@ def fly_faulted(cfg, world, model_dir, tmp_path, inject=None, *, ahead_m: float 
     step from inject_after_s into the avoid phase (or from the start with inject_on_ground). Returns the parts;
     the sim keeps running settle_s after the loop ends, nobody commanding, and is then closed."""
     from mavrl_deploy.dryrun import LockstepClock, free_udp_port
-    from mavrl_deploy.flight import FlightLoop
+    from mavrl_deploy.flight import build_stack
     from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.sensors.sim import LockstepDepthSource
@@ -237,7 +237,8 @@ def fly_faulted(cfg, world, model_dir, tmp_path, inject=None, *, ahead_m: float 
         link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{daemon_port}"), clock)
         depth = LockstepDepthSource(sim) if depth_factory is None else depth_factory(sim)
         writer = FlightLogWriter(log_path, clock, cfg.logging, metadata={"kind": "fault-injection", "config": cfg.name})
-        loop = FlightLoop(cfg, link, depth, policy, mpc, writer, clock, mission_goal(world, cfg, ahead_m))
+        loop = build_stack(cfg, link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer, clock=clock,
+                           goal_enu_m=mission_goal(world, cfg, ahead_m))
 
         def hook(t: float) -> None:
             if r is not None:

@@ -261,33 +261,32 @@ def test_arming_streams_setpoints_first_and_abort_lands(flight_models, empty_wor
 
 def test_speed_limit_pushes_back(flight_models):
     """Above flight.max_speed_m_s the forward acceleration along the velocity becomes a brake."""
-    from mavrl_deploy.flight import SPEED_LIMIT_DECEL_M_S2, FlightLoop
+    from mavrl_deploy.flight import SPEED_LIMIT_DECEL_M_S2, speed_limited_action
     from mavrl_deploy.records import PolicyAction
 
     cfg = small_config()
-    loop = FlightLoop.__new__(FlightLoop)
-    loop.cfg = cfg
-    loop._action = PolicyAction(np.array([4.0, 0.0, 0.0]), 0.1)
+    action = PolicyAction(np.array([4.0, 0.0, 0.0]), 0.1)
     est = type("E", (), {"vel_enu_m_s": np.array([0.0, 7.0, 0.0]), "yaw_enu_rad": math.pi / 2})()
-    a = loop._limited_action(est)
+    a = speed_limited_action(action, est, cfg.flight.max_speed_m_s)
     assert a.accel_heading_m_s2[0] == pytest.approx(-SPEED_LIMIT_DECEL_M_S2)
     assert a.accel_heading_m_s2[1] == pytest.approx(0.0, abs=1e-9) and a.yaw_rate_rad_s == 0.1
     est.vel_enu_m_s = np.array([0.0, 2.0, 0.0])
-    assert loop._limited_action(est) is loop._action
+    assert speed_limited_action(action, est, cfg.flight.max_speed_m_s) is action
 
 
 def test_goal_must_be_finite(flight_models):
-    from mavrl_deploy.flight import FlightLoop
+    from mavrl_deploy.flight import build_stack
 
     with pytest.raises(ValueError, match="goal_enu_m"):
-        FlightLoop(small_config(), None, None, type("P", (), {"depth_spec": None})(), None, None,
-                   type("C", (), {"now": lambda self: 0.0})(), [1.0, math.nan, 2.0])
+        build_stack(small_config(), link=None, depth_source=None, policy=type("P", (), {"depth_spec": None})(), mpc=None,
+                    log=None, clock=type("C", (), {"now": lambda self: 0.0})(), goal_enu_m=[1.0, math.nan, 2.0])
 
 
 def test_takeoff_turns_towards_the_goal():
     """Training starts within +-45 deg of the goal's bearing (sim_bridge/env.py), so the take-off yaws to face it."""
-    from mavrl_deploy.flight import FlightLoop, LoopStats
-    from mavrl_deploy.safety import Action, Directive
+    from mavrl_deploy.flight import LoopCounters
+    from mavrl_deploy.flight.actuate import Actuator
+    from mavrl_deploy.safety import Action, Directive, Phase
 
     class Recorder:
         def __init__(self):
@@ -301,12 +300,11 @@ def test_takeoff_turns_towards_the_goal():
             return True
 
     cfg = small_config()
-    loop = FlightLoop.__new__(FlightLoop)
-    loop.cfg, loop.stats, loop.link, loop.log = cfg, LoopStats(), Recorder(), Recorder()
+    link = Recorder()
+    actuator = Actuator(cfg, link, Recorder(), pilot=None, counters=LoopCounters())
     tm = type("T", (), {"pos_enu_m": np.array([1.0, 2.0, 0.0])})()
     for goal, expect in (((1.0, 30.0, 2.5), math.pi / 2), ((-20.0, -19.0, 2.5), -3 * math.pi / 4), ((1.5, 2.0, 2.5), 0.3)):
-        loop.goal_enu_m = np.array(goal)
-        loop._takeoff_t0 = None
-        loop._do_takeoff(Directive(Action.TAKEOFF, np.array([1.0, 2.0, 2.5]), 0.3), 0.0, tm)
-        loop._do_takeoff(Directive(Action.TAKEOFF, np.array([1.0, 2.0, 2.5]), 0.3), 0.5, tm)
-        assert loop.link.sent[-2:] == [pytest.approx(expect)] * 2, goal     # the goal overhead: the supervisor's yaw
+        actuator.enter_phase(Phase.TAKEOFF, 0.0)        # each take-off (or resumed one) starts its ramp afresh
+        for now in (0.0, 0.5):
+            actuator.execute(Directive(Action.TAKEOFF, np.array([1.0, 2.0, 2.5]), 0.3), now, tm, None, np.array(goal))
+        assert link.sent[-2:] == [pytest.approx(expect)] * 2, goal     # the goal overhead: the supervisor's yaw

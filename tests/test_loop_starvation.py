@@ -1,9 +1,9 @@
 """A starved control loop: injected delays -> deadline misses -> the loop degrades to the autopilot's position
 control, says so, and resumes the policy when healthy again, or lands if it stays starved (lockstep sim over real UDP).
 
-The delay is injected at the lowest level the loop has: `FlightLoop.delay_s` holds every tick on the clock before it
-runs (in lockstep the sim flies on meanwhile, exactly as a real vehicle would while the loop's thread is stuck), so the
-deadline accounting in `run()` sees real overruns. The goal-seeking test model of tests/test_flight.py flies.
+The delay is injected at the lowest level the loop has, its clock: `DelayingClock.delay_s` holds every tick on the clock
+before it runs (in lockstep the sim flies on meanwhile, exactly as a real vehicle would while the loop's thread is stuck),
+so the deadline accounting in `run()` sees real overruns. The goal-seeking test model of tests/test_flight.py flies.
 """
 
 from __future__ import annotations
@@ -16,12 +16,25 @@ from test_failsafes import assert_safe_end, fly_with_fault, logged_codes
 from test_flight import build_models, small_config
 
 from mavrl_deploy.config import FlightConfig
+from mavrl_deploy.dryrun import LockstepClock
 from mavrl_deploy.flight import StarvationMonitor
 from mavrl_deploy.flightlog.format import MPC_SETPOINT_KINDS
 from mavrl_deploy.flightlog.reader import FlightLogReader
 from mavrl_deploy.safety import Phase
 
 DELAY_S = 0.03           # every tick held 30 ms: 3 periods at 100 Hz, the loop manages ~33 Hz
+
+
+class DelayingClock(LockstepClock):
+    """The lockstep clock, holding every tick delay_s before it runs: the loop sleeps on the clock exactly once
+    between ticks, so after that sleep the sim flies on for delay_s more (the loop's thread busy elsewhere)."""
+
+    delay_s = 0.0
+
+    def sleep_until(self, t_s: float) -> None:
+        super().sleep_until(t_s)
+        if self.delay_s > 0.0:
+            super().sleep_until(self.now() + self.delay_s)
 
 
 @pytest.fixture(scope="session")
@@ -67,9 +80,10 @@ def _flight(flight_models, world, tmp_path, cfg, stop_after_s: float | None):
 
     def inject(loop, sim, t):
         state.setdefault("t0", t)
-        loop.delay_s = DELAY_S if stop_after_s is None or t < state["t0"] + stop_after_s else 0.0
+        loop.clock.delay_s = DELAY_S if stop_after_s is None or t < state["t0"] + stop_after_s else 0.0
 
-    f = fly_with_fault(cfg, world, flight_models["goal"], tmp_path, inject, ahead_m=8.0, max_sim_s=60.0)
+    f = fly_with_fault(cfg, world, flight_models["goal"], tmp_path, inject, ahead_m=8.0, max_sim_s=60.0,
+                       clock_factory=DelayingClock)
     return f, state
 
 
@@ -94,7 +108,7 @@ def test_starved_loop_holds_position_then_resumes_and_arrives(flight_models, emp
     assert _mpc_setpoints_between(f.log_path, starved.t_s + 0.05, recovered.t_s - 0.05) == 0
     # ... and the policy flew again after it (MPC setpoints until the goal).
     assert _mpc_setpoints_between(f.log_path, recovered.t_s, ev["goal_reached"].t_s) > 50
-    assert r.stats["starvations"] == 1 and r.stats["starved_ticks"] > 0
+    assert r.stats.starvations == 1 and r.stats.starved_ticks > 0
     assert {"loop_starved", "loop_recovered"} <= set(logged_codes(f))
     assert_safe_end(f, "landed")
 

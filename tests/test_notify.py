@@ -20,9 +20,22 @@ import pytest
 from test_flight import build_models, mission_goal, small_config
 
 from mavrl_deploy.config import PACKAGE_ROOT
+from mavrl_deploy.mavlink.link import MavlinkLink
 
 pytestmark = pytest.mark.integration
 WATCHDOG_USEC = 200_000          # WatchdogSec=0.2 s -> the daemon pings every 0.1 s (half, systemd's advice)
+
+
+class StallingLink(MavlinkLink):
+    """The real link; setting stall_s makes its next poll() block that long first, once (a stuck driver call)."""
+
+    stall_s = 0.0
+
+    def poll(self, *args, **kwargs):
+        if self.stall_s > 0.0:
+            stall, self.stall_s = self.stall_s, 0.0
+            time.sleep(stall)
+        return super().poll(*args, **kwargs)
 
 
 @pytest.fixture(scope="session")
@@ -85,9 +98,8 @@ def sim_server(tmp_path):
 def test_loop_feeds_watchdog_and_stops_when_stalled(flight_models, sim_server, tmp_path):
     from mavrl_deploy.clock import MonotonicClock
     from mavrl_deploy.dryrun import load_policy_and_mpc
-    from mavrl_deploy.flight import FlightLoop
+    from mavrl_deploy.flight import build_stack
     from mavrl_deploy.flightlog.writer import FlightLogWriter
-    from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.safety import Phase
     from mavrl_deploy.sensors.sim import SimCameraSource, telemetry_boot_offset
     from mavrl_deploy.systemd_notify import SystemdNotifier
@@ -97,19 +109,19 @@ def test_loop_feeds_watchdog_and_stops_when_stalled(flight_models, sim_server, t
     notifier = SystemdNotifier({"NOTIFY_SOCKET": listener.path, "WATCHDOG_USEC": str(WATCHDOG_USEC)})
     policy, mpc = load_policy_and_mpc(cfg, flight_models["goal"])
     clock = MonotonicClock()
-    link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{port}"), clock)
+    link = StallingLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{port}"), clock)
     depth = SimCameraSource(server.camera_address, lambda: telemetry_boot_offset(link))
     writer = FlightLogWriter(tmp_path / "notify.mcap", clock, cfg.logging)
     # On the ground, start not requested: the loop ticks in preflight, which is all the watchdog needs.
-    loop = FlightLoop(cfg, link, depth, policy, mpc, writer, clock, mission_goal(world, cfg), notifier=notifier,
-                      auto_start=False)
+    loop = build_stack(cfg, link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer, clock=clock,
+                       goal_enu_m=mission_goal(world, cfg), notifier=notifier, auto_start=False)
     runner = threading.Thread(target=loop.run, daemon=True)
     stall_s = 1.0
     try:
         runner.start()
         time.sleep(2.0)
         t_stall = time.monotonic()
-        loop.stall_s = stall_s             # injected: the next tick blocks for 1 s (a stuck driver call)
+        link.stall_s = stall_s             # injected: the next poll blocks for 1 s (a stuck driver call)
         time.sleep(stall_s + 1.5)
         loop.request_abort("test over")
         runner.join(timeout=10)

@@ -127,13 +127,14 @@ class ReactivePlanner:
 
 
 class ReactivePolicy:
-    """`FlightLoop`'s policy interface around ReactivePlanner: depth_spec, reset(), step(depth_u8, x_t) -> PolicyStep.
+    """The flight loop's Policy port (flight/ports.py) around ReactivePlanner: step(depth_u8, x_t) -> PolicyStep.
 
     step never raises on a well-formed input and returns finite actions within act_max; z_t / z_vae are zeros
     (there is no latent), has_decoder is False so the loop never asks for reconstructions.
     """
 
     model_dir = "reactive"
+    manifest = None         # no trained model: nothing for model_fit to check
     has_decoder = False
 
     def __init__(self, cfg: ReactiveConfig | None = None):
@@ -162,6 +163,21 @@ class ReactivePolicy:
         raw = np.clip(np.concatenate([a, [r]]) / ACT_MAX, -1.0, 1.0).astype(np.float32)
         return PolicyStep(PolicyAction(accel_heading_m_s2=a, yaw_rate_rad_s=r), raw, np.zeros(256, np.float32),
                           np.zeros(64, np.float32))
+
+    @property
+    def frame_encoder(self) -> None:
+        """No encoder: the flight loop steps the planner on the image (step)."""
+        return None
+
+    def step_encoded(self, z_vae: np.ndarray, x_t: np.ndarray):
+        from mavrl_deploy.policy import PolicyInputError
+
+        raise PolicyInputError("reactive.step_encoded: the reactive planner has no latent; step() takes the image "
+                               "(frame_encoder is None)")
+
+    def prime(self) -> bool:
+        """Nothing to warm: the planner has no graphs."""
+        return False
 
     def reconstruct(self, z_t: np.ndarray):
         from mavrl_deploy.policy import PolicyLoadError

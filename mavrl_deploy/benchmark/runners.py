@@ -319,14 +319,13 @@ def run_trial_full(spec: TrialSpec, keep_trajectory: bool = True) -> TrialResult
     if state["end"] in ("collision", "crash"):
         collision_idx = int(min(np.searchsorted(ta, state["collided_t"]), len(ta) - 1))
     reason = "timeout" if state["end"] in (None, "timeout", "goal") else str(state["end"])
-    if state["end"] is None and result.stats.get("tick_errors", 0):
+    if state["end"] is None and result.stats.tick_errors:
         # The loop gave up on repeated tick exceptions (a bug, logged by flight.py): not a navigation outcome.
         reason = "loop_error"
     m = score_trajectory(ta, pa, va, goal, spec.start_enu_m, reference_for(spec), collision_idx, reason, spec.goal_tolerance_m)
     st = result.stats
     traj, speed = _downsample(ta, pa, va) if keep_trajectory else (None, None)
-    return TrialResult(spec, "full", m, float(st.get("avoid_tick_ms_p50", st.get("tick_ms_p50", math.nan))),
-                       float(st.get("avoid_tick_ms_p99", st.get("tick_ms_p99", math.nan))), time.monotonic() - t_wall,
+    return TrialResult(spec, "full", m, float(st.avoid_tick_ms_p50), float(st.avoid_tick_ms_p99), time.monotonic() - t_wall,
                        traj, speed, tuple(str(e) for e in result.events))
 
 

@@ -61,7 +61,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from mavrl_deploy.clock import MonotonicClock
     from mavrl_deploy.config import load_drone_config
-    from mavrl_deploy.flight import FlightLoop
+    from mavrl_deploy.flight import build_stack
     from mavrl_deploy.flightlog.format import FlightLogError
     from mavrl_deploy.flightlog.writer import FlightLogWriter, default_log_path
     from mavrl_deploy.manifest import ManifestError
@@ -113,7 +113,8 @@ def _run(args: argparse.Namespace) -> int:
         link.close()
         print(f"mavrl fly: {exc}", file=sys.stderr)
         return 1
-    loop = FlightLoop(cfg, link, depth, policy, mpc, writer, clock, args.goal, notifier=notifier)
+    loop = build_stack(cfg, link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer, clock=clock,
+                       goal_enu_m=args.goal, notifier=notifier)
     signals = {"n": 0}
 
     def on_signal(signum, _frame):
@@ -135,6 +136,6 @@ def _run(args: argparse.Namespace) -> int:
             signal.signal(s, h)
         notifier.close()
     st = result.stats
-    print(f"mavrl fly: ended in {result.phase.value}; tick p50 {st['tick_ms_p50']:.2f} ms, p99 {st['tick_ms_p99']:.2f} ms, "
-          f"overruns {st['overruns']}, MPC fallbacks {st['mpc_fallbacks']}; log {log_path}", flush=True)
+    print(f"mavrl fly: ended in {result.phase.value}; tick p50 {st.tick_ms_p50:.2f} ms, p99 {st.tick_ms_p99:.2f} ms, "
+          f"overruns {st.overruns}, MPC fallbacks {st.mpc_fallbacks}; log {log_path}", flush=True)
     return 0 if result.phase == Phase.DONE else 1

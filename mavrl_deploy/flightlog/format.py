@@ -6,9 +6,6 @@ import struct
 from dataclasses import dataclass
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
-# Supervisor event codes of a normal mission (everything else is a failsafe or a fault: WARNING).
-NOMINAL_EVENT_CODES = frozenset({"preflight_ok", "armed", "takeoff_done", "goal_reached", "stopped", "hover_done",
-                                 "landed", "recovered"})
 # foxglove.Log levels.
 LOG_INFO, LOG_WARNING, LOG_ERROR = 2, 3, 4
 # /setpoint kinds that carry the MPC's command (rates + thrust; "attitude" also the attitude target it went out as)

@@ -35,14 +35,14 @@ from mavrl_deploy.flightlog.encoding import (
 from mavrl_deploy.flightlog.format import (
     CLOSE_TIMEOUT_S,
     FLUSH_SLACK_S,
+    LOG_ERROR,
     LOG_INFO,
     LOG_WARNING,
-    NOMINAL_EVENT_CODES,
     RECON_QUEUE_BYTES,
     FlightLogError,
 )
 from mavrl_deploy.flightlog.schemas import SCHEMAS, TOPICS
-from mavrl_deploy.records import CameraIntrinsics, DepthFrame
+from mavrl_deploy.records import CameraIntrinsics, DepthFrame, Severity
 from mavrl_deploy.thread_priority import background_this_thread
 
 
@@ -266,7 +266,8 @@ class FlightLogWriter:
     @_never_raises
     def log_event(self, event) -> bool:
         """A safety.SupervisorEvent, on /supervisor/event and as text on /log."""
-        level = LOG_INFO if event.code in NOMINAL_EVENT_CODES else LOG_WARNING
+        severity = event.code.severity       # a normal mission's events are INFO, failsafes and faults WARNING
+        level = LOG_INFO if severity is Severity.NOMINAL else LOG_ERROR if severity is Severity.ERROR else LOG_WARNING
         self._put("/log", event.t_s, lambda e: {"timestamp": stamp(e.t_s), "level": level, "message": str(e),
                                                  "name": "supervisor", "file": "", "line": 0}, event, 300)
         return self._put("/supervisor/event", event.t_s, lambda e: {

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import enum
-from dataclasses import dataclass
-
 from mavrl_deploy.mavlink.wire import mavutil
+from mavrl_deploy.records import FlightMode, LandedState  # records that cross stages: records.py holds them
 
 # PX4 custom_mode packs main mode in bits 16-23 and sub mode in bits 24-31 (px4_custom_mode.h;
 # docs/px4.md). Names as PX4 and QGroundControl print them.
@@ -20,33 +18,6 @@ PX4_MODE_BY_NAME.update({f"POSCTL.{name}": (3, sub) for sub, name in PX4_POSCTL_
 # ArduCopter custom_mode numbers (pymavlink's table, from ArduCopter's Mode::Number).
 ARDUCOPTER_MODES: dict[int, str] = dict(mavutil.mode_mapping_acm)
 ARDUCOPTER_MODE_BY_NAME = {name: number for number, name in ARDUCOPTER_MODES.items()}
-
-COMPANION_MODES = ("OFFBOARD", "GUIDED", "GUIDED_NOGPS")
-LAND_MODES = ("AUTO.LAND", "AUTO.PRECLAND", "LAND")
-
-
-@dataclass(frozen=True)
-class FlightMode:
-    """An autopilot flight mode decoded from HEARTBEAT.custom_mode, the same record for every dialect."""
-
-    autopilot: str      # "px4", "ardupilot" or "unknown"
-    name: str           # "OFFBOARD", "AUTO.LOITER", "POSCTL", "GUIDED", ... or "UNKNOWN(...)"
-    custom_mode: int    # the raw HEARTBEAT.custom_mode
-    main: int = 0       # PX4 main mode; ArduPilot: the mode number
-    sub: int = 0        # PX4 sub mode; ArduPilot: 0
-
-    @property
-    def is_companion(self) -> bool:
-        """The mode in which the autopilot follows our setpoints (PX4 OFFBOARD, ArduPilot GUIDED*)."""
-        return self.name in COMPANION_MODES
-
-    @property
-    def is_land(self) -> bool:
-        return self.name in LAND_MODES
-
-    def __str__(self) -> str:
-        return self.name
-
 
 UNKNOWN_MODE = FlightMode("unknown", "UNKNOWN", 0)
 
@@ -70,16 +41,6 @@ def decode_mode(autopilot: str, custom_mode: int) -> FlightMode:
         return FlightMode("ardupilot", ARDUCOPTER_MODES.get(custom_mode, f"UNKNOWN({custom_mode})"), custom_mode,
                           custom_mode, 0)
     return FlightMode("unknown", f"UNKNOWN({custom_mode})", custom_mode)
-
-
-class LandedState(enum.IntEnum):
-    """EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE)."""
-
-    UNDEFINED = 0
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
 
 
 def decode_landed_state(value: int) -> LandedState:

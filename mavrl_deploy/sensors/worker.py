@@ -34,12 +34,12 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
 from mavrl_deploy.frames import quat_normalize
-from mavrl_deploy.records import DepthFrame
+from mavrl_deploy.records import DepthFrame, PreparedDepth
 from mavrl_deploy.sensors.stamps import StampCheck
 from mavrl_deploy.thread_priority import background_this_thread
 
@@ -102,18 +102,6 @@ class AttitudeHistory:
         if float(q0 @ q1) < 0.0:
             q1 = -q1
         return quat_normalize((1.0 - a) * q0 + a * q1)
-
-
-@dataclass(frozen=True)
-class PreparedDepth:
-    """A depth frame and its network input (size x size uint8), or the reason it could not be preprocessed."""
-
-    frame: DepthFrame
-    image_u8: np.ndarray | None
-    error: str | None
-    prep_ms: float
-    z_vae: np.ndarray | None = None              # the encoder's code of image_u8 (with `encode`), else None
-    encode_error: Exception | None = None        # what `encode` raised (a non-finite encoder output)
 
 
 class DepthWorker:

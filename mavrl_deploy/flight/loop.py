@@ -1,0 +1,327 @@
+"""The real-time flight loop: `mavrl fly`, both dry runs and the benchmarks run this, only the ports differ.
+
+One `tick()` is one control step (docs/architecture.md): poll the link -> feed the estimator -> take the newest depth
+frame -> supervisor step on what the guards measured -> execute its directive (actuate.py) -> log. `run()`
+ticks on the clock at flight.setpoint_rate_hz with deadline accounting (a tick that ends after the next
+deadline is an overrun, counted with its size; the schedule then restarts from now instead of bursting to catch
+up), feeds the starvation monitor, sends systemd READY / WATCHDOG / STATUS from inside the tick, turns
+`request_abort()` (SIGTERM) into a supervisor abort (land when flying), and releases the link, the camera and the
+log in `finally`. Build it with `stack.build_stack`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mavrl_deploy.config import DroneConfig
+from mavrl_deploy.estimator import Estimator, EstimatorNotReady
+from mavrl_deploy.flight.actuate import Actuator
+from mavrl_deploy.flight.guards import DepthGuard, StarvationMonitor
+from mavrl_deploy.flight.pilot import Pilot
+from mavrl_deploy.flight.ports import Clock, FlightLog, Link, Policy
+from mavrl_deploy.flight.realtime import IdleWait, RealtimeSection, TickGate, collect_garbage
+from mavrl_deploy.flight.service import ServiceHeartbeat
+from mavrl_deploy.flight.stats import FlightResult, LoopCounters, TrajectoryRecorder
+from mavrl_deploy.records import EventCode, Phase, StateEstimate, Telemetry
+from mavrl_deploy.safety import COMMANDING, TERMINAL, Supervisor, SupervisorInputs, SupervisorOutput
+from mavrl_deploy.sensors.worker import AttitudeHistory, DepthWorker
+
+log = logging.getLogger(__name__)
+
+# Behind the schedule by more than this many periods: restart it from now (a stall, not jitter).
+RESYNC_PERIODS = 1.0
+# Consecutive tick exceptions (bugs) after which the loop stops commanding and exits.
+MAX_TICK_ERRORS = 20
+LINK_STATS_PERIOD_S = 1.0
+# Position and attitude stream rate asked of the autopilot: the estimator needs several samples per
+# policy step, and PX4's onboard link default for LOCAL_POSITION_NED is 30 Hz.
+TELEMETRY_STREAM_HZ = 50.0
+_LOG_ERROR = 4      # the log writer's foxglove.Log level of a failed tick
+
+
+@dataclass(frozen=True)
+class LoopParts:
+    """Everything a FlightLoop runs on, wired by stack.build_stack."""
+
+    cfg: DroneConfig
+    link: Link
+    depth: DepthWorker
+    policy: Policy
+    log: FlightLog
+    clock: Clock
+    real_time: bool
+    goal_enu_m: np.ndarray
+    supervisor: Supervisor
+    estimator: Estimator
+    counters: LoopCounters
+    gate: TickGate
+    depth_guard: DepthGuard
+    pilot: Pilot
+    actuator: Actuator
+    starvation: StarvationMonitor
+    heartbeat: ServiceHeartbeat
+    attitudes: AttitudeHistory | None
+
+
+class FlightLoop:
+    """The flight loop (see the module docstring). One thread calls tick()/run(); request_abort() from any."""
+
+    def __init__(self, parts: LoopParts) -> None:
+        p = parts
+        self.cfg, self.link, self.log, self.clock = p.cfg, p.link, p.log, p.clock
+        self.policy, self.supervisor, self.estimator = p.policy, p.supervisor, p.estimator
+        self.goal_enu_m = p.goal_enu_m
+        self.stats = p.counters
+        self.gate = p.gate
+        self.starvation = p.starvation
+        self.period_s = 1.0 / p.cfg.flight.setpoint_rate_hz
+        self._real_time = p.real_time
+        self._depth, self._depth_guard, self._attitudes = p.depth, p.depth_guard, p.attitudes
+        self._pilot, self._actuator, self._heartbeat = p.pilot, p.actuator, p.heartbeat
+        self._idle = IdleWait(p.clock, p.real_time, p.link.fileno() if p.real_time else None, self._take_in, self._prime)
+        self._trajectory = TrajectoryRecorder()
+        self._next_tick_s = math.inf        # when run() starts the next tick (monotonic s; inf: unknown)
+        self._frame = None
+        self._abort_reason: str | None = None
+        self._streams_requested = False
+        self._phase = self.supervisor.phase
+        self._phases_visited = [self._phase.value]
+        self._last_link_stats = -math.inf
+        self._consecutive_errors = 0
+        self._closed = False
+        self._log_failure_reported = False
+
+    def request_abort(self, reason: str = "abort requested") -> None:
+        """Land if flying, give up if on the ground; safe to call from a signal handler."""
+        self._abort_reason = reason
+
+    @property
+    def phase(self) -> Phase:
+        return self.supervisor.phase
+
+    # -- the tick ---------------------------------------------------------------------------------
+
+    def tick(self) -> SupervisorOutput:
+        """One control step; never raises for bad input (a failsafe instead)."""
+        if self._depth.threaded:
+            self._depth.start()
+        else:
+            self._depth.sync()
+        self.gate.close()
+        try:
+            return self._timed_tick()
+        finally:
+            self.gate.open(self._next_tick_s)
+
+    def _timed_tick(self) -> SupervisorOutput:
+        t0, c0, now = time.perf_counter(), time.thread_time(), self.clock.now()
+        self._ingest(self.link.poll())
+        frame_shift = self._take_frame_shift()
+        tm = self.link.telemetry
+        if tm is not None and not self._streams_requested:
+            self.link.request_telemetry_streams(TELEMETRY_STREAM_HZ)
+            self._streams_requested = True
+        self._take_depth(tm)
+        est = self._estimate(now)
+        if self._abort_reason is not None:
+            self.supervisor.request_abort(self._abort_reason)
+        out = self.supervisor.step(SupervisorInputs(
+            now_s=now, telemetry=tm, depth_t_s=self._depth_stamp(), policy_ok=self._pilot.policy_ok,
+            mpc_ok=self._pilot.mpc_ok, command_error=self._actuator.pop_command_error(),
+            depth_problem=self._depth_guard.problem, frame_shift_enu_m=frame_shift,
+            mpc_fail_streak=self._pilot.mpc_streak.ticks, mpc_fail_reason=self._pilot.mpc_streak.last_reason,
+            estimate_ok=est is not None, starved_since_s=self.starvation.starved_since_s))
+        for ev in out.events:
+            self.log.log_event(ev)
+            log.log(ev.code.severity.log_level, "%s", ev)
+        if out.phase != self._phase:
+            self._enter_phase(out.phase, now)
+        self._actuator.execute(out.directive, now, tm, est, self.goal_enu_m)
+        self._check_log(now)
+        self._account(now, t0, c0, out.phase)
+        return out
+
+    def _ingest(self, snapshots: list[Telemetry]) -> None:
+        """Telemetry snapshots into the estimator, the log, the attitude history and the trajectory."""
+        for tm in snapshots:
+            self.estimator.update(tm)
+            self.log.log_telemetry(tm)
+            if self._attitudes is not None:
+                self._attitudes.add(tm.att_t_s, tm.q_enu_flu)
+            self._trajectory.add(tm)
+
+    def _take_frame_shift(self) -> np.ndarray | None:
+        """An EKF reset moved the autopilot's local frame: the goal and the held points move with it (safety.py)."""
+        shift = self.estimator.pop_reset_jump()
+        if shift is not None:
+            self.goal_enu_m = self.goal_enu_m + shift
+            self._actuator.land.shift(shift)
+        return shift
+
+    def _take_depth(self, tm: Telemetry | None) -> None:
+        frame = self._depth.latest()
+        if frame is not None and frame is not self._frame:
+            self._frame = frame
+            self.stats.depth_frames += 1
+            self.log.log_depth(frame)
+            self._depth_guard.on_frame(frame, self.phase, tm)
+
+    def _depth_stamp(self) -> float | None:
+        """Exposure time of the newest depth the policy can fly on (preprocessed by the worker): a camera that
+        stops, or a worker that falls behind (starved of CPU, waiting for the attitude), is stale depth alike."""
+        prepared = self._depth.prepared()
+        if prepared is None:
+            return None
+        f = prepared.frame      # aged by its arrival as well: a stamp can claim a freshness the arrival refutes
+        return min(f.stamp_s, f.arrival_s) if math.isfinite(f.arrival_s) else f.stamp_s
+
+    def _estimate(self, now: float) -> StateEstimate | None:
+        try:
+            return self.estimator.state_at(now, covariance=False)
+        except EstimatorNotReady:
+            return None
+
+    def _enter_phase(self, phase: Phase, now: float) -> None:
+        prev, self._phase = self._phase, phase
+        self._phases_visited.append(phase.value)
+        self._actuator.enter_phase(phase, now)
+        self._heartbeat.phase_changed(now, self._status_text())
+        log.info("flight: %s -> %s", prev.value, phase.value)
+
+    def _check_log(self, now: float) -> None:
+        if not self._log_failure_reported and self.log.failure is not None:
+            self._log_failure_reported = True
+            self._note(now, EventCode.LOG_STOPPED, f"flight log stopped: {self.log.failure}; the flight goes on without it")
+
+    def _account(self, now: float, t0: float, c0: float, phase: Phase) -> None:
+        tick_ms = (time.perf_counter() - t0) * 1e3
+        cpu_ms = (time.thread_time() - c0) * 1e3
+        self.stats.ticks += 1
+        self.stats.tick_ms.append(tick_ms)
+        if phase == Phase.AVOID:
+            self.stats.avoid_tick_ms.append(tick_ms)
+            self.stats.avoid_tick_cpu_ms.append(cpu_ms)
+        self.log.log_loop_timing(now, tick_ms, overruns=self.stats.overruns, cpu_ms=cpu_ms)
+        if now - self._last_link_stats >= LINK_STATS_PERIOD_S:
+            self._last_link_stats = now
+            self.log.log_link_stats(now, self.link.stats.as_dict())
+        self.stats.watchdogs += self._heartbeat.tick(now, self._status_text)
+
+    def _note(self, now: float, code: EventCode, reason: str) -> None:
+        """A loop event in the supervisor's journal (a note: same phase before and after), the log and the journal."""
+        ev = self.supervisor.note(now, code, reason)
+        self.log.log_event(ev)
+        log.log(code.severity.log_level, "%s", ev)
+
+    def _status_text(self) -> str:
+        tm = self.link.telemetry
+        where = "" if tm is None else f", alt {tm.pos_enu_m[2]:.1f} m, mode {tm.mode.name}"
+        d = "" if tm is None else f", goal {float(np.linalg.norm(self.goal_enu_m[:2] - tm.pos_enu_m[:2])):.1f} m"
+        return (f"{self.phase.value}{where}{d}; ticks {self.stats.ticks}, overruns {self.stats.overruns}, "
+                f"MPC fallbacks {self.stats.mpc_fallbacks}")
+
+    # -- between ticks ----------------------------------------------------------------------------
+
+    def _take_in(self, max_messages: int) -> None:
+        t0 = time.perf_counter()
+        self._ingest(self.link.poll(max_messages=max_messages))
+        self.stats.ingest_ms.append((time.perf_counter() - t0) * 1e3)
+
+    def _prime(self) -> None:
+        try:
+            self.stats.primes += int(self.policy.prime())
+        except Exception as exc:  # a cache warm-up must never cost a tick: the step itself reports errors
+            log.debug("flight: policy prime failed: %s", exc)
+
+    def _on_starvation(self, change: str, now: float) -> None:
+        if change == "starved":
+            self.stats.starvations += 1
+            self._actuator.new_starvation()
+            self._note(now, EventCode.LOOP_STARVED, f"{self.starvation.reason}; holding on the autopilot's position control")
+        else:
+            self._note(now, EventCode.LOOP_RECOVERED, f"{self.starvation.reason}; the policy flies again")
+            if self.phase == Phase.AVOID:      # the memory and the warm start are stale: start over as a new episode
+                self._pilot.restart(now)
+
+    # -- run --------------------------------------------------------------------------------------
+
+    def run(self, max_duration_s: float | None = None) -> FlightResult:
+        """Tick at the setpoint rate until a terminal phase (DONE, RELEASED, ABORTED); always closes."""
+        t_start = self.clock.now()
+        deadline = t_start
+        try:
+            with RealtimeSection(self._real_time):
+                while True:
+                    if self._real_time:     # the gate tells the threads waiting on it how much slack is left
+                        self._next_tick_s = deadline + self.period_s
+                    out = self._guarded_tick()
+                    if out is False or (out is not None and out.phase in TERMINAL):
+                        break
+                    now = self.clock.now()
+                    if max_duration_s is not None and now - t_start > max_duration_s and self._abort_reason is None:
+                        self.request_abort(f"flight exceeded {max_duration_s:.0f} s")
+                    deadline += self.period_s
+                    late = now - deadline
+                    if late > 0.0:
+                        self.stats.overrun(late)
+                        if late > RESYNC_PERIODS * self.period_s:
+                            deadline = now
+                    if self._phase in COMMANDING or self.starvation.starved:   # on the ground a slow tick harms nothing
+                        change = self.starvation.record(now, late)
+                        if change is not None:
+                            self._on_starvation(change, now)
+                    collect_garbage()
+                    self._idle.until(deadline, self._policy_due(deadline))
+        finally:
+            self.close()
+        return self.result()
+
+    def _guarded_tick(self) -> SupervisorOutput | None | bool:
+        """tick(), surviving a bug in it: None after a failed tick, False after MAX_TICK_ERRORS in a row."""
+        try:
+            out = self.tick()
+            self._consecutive_errors = 0
+            return out
+        except Exception as exc:  # a bug in the loop: keep the schedule, count it, give up after many
+            self.stats.tick_errors += 1
+            self._consecutive_errors += 1
+            log.exception("flight: tick failed")
+            self.log.log_text(self.clock.now(), f"tick failed: {type(exc).__name__}: {exc}", level=_LOG_ERROR)
+            if self._consecutive_errors >= MAX_TICK_ERRORS:
+                log.error("flight: %d consecutive tick failures; stopping (the autopilot's failsafe takes over)",
+                          self._consecutive_errors)
+                return False
+            return None
+
+    def _policy_due(self, tick_s: float) -> bool:
+        """The tick at tick_s will step the policy (the avoid phase flies it, at its period)."""
+        return self._phase == Phase.AVOID and not self.starvation.starved and self._pilot.schedule.due_by(tick_s)
+
+    def result(self) -> FlightResult:
+        return FlightResult.of(self.supervisor.phase, self.supervisor.events, self.stats.snapshot(), self._trajectory,
+                               self._phases_visited)
+
+    def close(self) -> None:
+        """Stop the log (closed, not abandoned), the camera and the link; idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self._heartbeat.stopping()
+        for what, fn in (("depth source", self._depth.close), ("MAVLink link", self.link.close)):
+            try:
+                fn()
+            except Exception as exc:  # release everything even if one part fails
+                log.warning("flight: closing the %s failed: %s", what, exc)
+        try:
+            self.stats.log_dropped = int(self.log.stats().dropped)
+            self.log.log_text(self.clock.now(), f"flight ended in {self.supervisor.phase.value}; "
+                              + ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                                          for k, v in self.stats.snapshot().as_dict().items()))
+            self.log.close()
+        except Exception as exc:
+            log.warning("flight: closing the log failed: %s", exc)
