@@ -14,7 +14,8 @@ Figures (one name=value line each, also in bench/results/dry_run_success.json):
   (success rate x N), success_gap= (kinematic - dry-run, in maps), dry_run_vs_kinematic_ratio=,
   tick_ms_p50= / tick_ms_p99= (the loop's whole tick: telemetry, supervisor, policy step, MPC and send, every
   tick of the avoid phases, read back from the MCAP logs; the policy step is the LSTM and actor on the newest
-  frame's code, the VAE encoder having run on the frame's arrival in the depth worker, see flight.py),
+  frame's code, the VAE encoder having run on the frame's arrival in the depth worker, see
+  mavrl_deploy/flight/pilot.py),
   mpc_fallbacks=, overruns=, motor_saturation_pct= (median over the maps of the share of airborne sim physics steps
   with a motor pinned at 0 or full thrust: the airframe asked for more torque or thrust than it has),
   host_steal_pct= (the share of CPU time the VM's host took from it during the
@@ -66,10 +67,11 @@ def avoid_tick_ms(log_path: Path, field: str = "tick_ms") -> list[float]:
     """`field` (tick_ms, or cpu_ms) of every /loop_timing message between takeoff_done and the end of the avoid
     phase (the first transition out of it)."""
     from mavrl_deploy.flightlog.reader import FlightLogReader
+    from mavrl_deploy.records import EventCode
 
     with FlightLogReader(log_path) as reader:
         events = list(reader.events())
-        t0 = next((e["t_s"] for e in events if e["code"] == "takeoff_done"), None)
+        t0 = next((e["t_s"] for e in events if e["code"] == EventCode.TAKEOFF_DONE), None)
         if t0 is None:
             return []
         t1 = next((e["t_s"] for e in events if e["from_phase"] == "avoid" and e["to_phase"] != "avoid"

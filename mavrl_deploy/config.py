@@ -170,7 +170,7 @@ class FlightConfig:
     takeoff_speed_m_s: float = spec(1.0, 0.2, 5.0, "climb speed during take-off")
     max_speed_m_s: float = spec(6.0, 0.5, 20.0, "hard horizontal speed limit")
     mission_timeout_s: float = spec(100.0, 5.0, 3600.0, "abort the avoidance phase after this")
-    # Loop starvation (flight.StarvationMonitor): rate setpoints need a live loop, position setpoints do not.
+    # Loop starvation (flight/guards.py StarvationMonitor): rate setpoints need a live loop, position setpoints do not.
     starve_window_s: float = spec(1.0, 0.1, 10.0, "sliding window in which deadline misses are counted")
     starve_late_periods: float = spec(1.0, 0.0, 100.0, "a tick ending this many setpoint periods past its deadline is "
                                       "a miss (a setpoint lost; a few ms of jitter is not)")

@@ -2,7 +2,7 @@
 
 CPython runs one thread's bytecode at a time. A tick hands the GIL away at every socket call, ctypes MPC
 solve and ONNX Runtime run. A background thread that picks it up then keeps it until the switch interval
-forces it off (flight.GIL_SWITCH_S), or longer inside a C call that does not release it (json.dumps of a
+forces it off (flight/realtime.py GIL_SWITCH_S), or longer inside a C call that does not release it (json.dumps of a
 record, a numpy op on a whole depth frame). Measured in a lockstep flight (world 7000): with the
 flight log's writer thread working during ticks, the avoid-phase tick p99 was 10.1 ms and the MPC solve's
 p99 5.4 ms; with the same records written in the loop's own thread, 8.1 and 1.7 ms.

@@ -121,7 +121,7 @@ def test_two_process_mission_takeoff_goal_landing(flight_models, mission, tmp_pa
     # Real time on a shared machine: the loop must hold at least a 50 Hz floor (configured 100 Hz).
     assert len(rate_t) / (events["goal_reached"] - events["takeoff_done"]) >= 50.0
     assert np.max(np.diff(rate_t)) < 0.25     # never a gap near PX4's 1 s offboard-loss timeout
-    # between ticks the loop took the telemetry in as it came (FlightLoop._idle_until): most bursts, not the ticks
+    # between ticks the loop took the telemetry in as it came (flight/realtime.py IdleWait): most bursts, not the ticks
     stats = dict(kv.split("=", 1) for kv in ended[0].split("; ", 1)[1].split(", "))
     assert int(stats["ingests"]) > 0.3 * int(stats["ticks"]), stats
     # and warmed the policy's graphs before (nearly) every policy tick

@@ -1,4 +1,4 @@
-"""The flight loop (mavrl_deploy/flight.py) against the lockstep sim over real UDP, with real ONNX Runtime and MCAP.
+"""The flight loop (mavrl_deploy/flight/) against the lockstep sim over real UDP, with real ONNX Runtime and MCAP.
 
 The models: training may not have produced models/default yet, so the tests export their own through the
 real export path (learning.checkpoint + learning.export): a GOAL-SEEKING model whose VAE and LSTM are random

@@ -11,8 +11,8 @@ least `min_free_m` long (none: brake and turn to the freest one). The command is
 a = k_v (v_cmd - v), v_cmd at bearing phi with the speed that stops `stop_margin_m` short of the free
 length at `brake_m_s2` (capped at `cruise_m_s`), altitude held on the goal's, yaw rate k_psi phi.
 
-`ReactivePolicy` has the interface `flight.FlightLoop` expects from `policy` (depth_spec, reset, step ->
-PolicyStep, has_decoder), so `mavrl_deploy.dryrun.fly_lockstep` flies it as it flies the ONNX model.
+`ReactivePolicy` is the flight loop's Policy port (mavrl_deploy/flight/ports.py: depth_spec, reset, step ->
+PolicyStep, has_decoder, no frame encoder), so `mavrl_deploy.dryrun.fly_lockstep` flies it as it flies the ONNX model.
 """
 
 from __future__ import annotations

@@ -320,7 +320,7 @@ def run_trial_full(spec: TrialSpec, keep_trajectory: bool = True) -> TrialResult
         collision_idx = int(min(np.searchsorted(ta, state["collided_t"]), len(ta) - 1))
     reason = "timeout" if state["end"] in (None, "timeout", "goal") else str(state["end"])
     if state["end"] is None and result.stats.tick_errors:
-        # The loop gave up on repeated tick exceptions (a bug, logged by flight.py): not a navigation outcome.
+        # The loop gave up on repeated tick exceptions (a bug, logged by flight/loop.py): not a navigation outcome.
         reason = "loop_error"
     m = score_trajectory(ta, pa, va, goal, spec.start_enu_m, reference_for(spec), collision_idx, reason, spec.goal_tolerance_m)
     st = result.stats

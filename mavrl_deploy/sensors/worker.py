@@ -3,7 +3,7 @@
 The flight loop's tick must stay within a few milliseconds (policy tick + MPC + send, p99 <= 5 ms),
 and mapping an 848x480 D435i frame onto the 256x256 network view costs 2-5 ms on a small CPU. So the
 worker polls the source (a `DepthSource`: `latest()` never blocks) every `poll_s`, and when a new frame
-appears runs `depth.preprocess_depth` on it (and, with `encode`, the policy's encoder: see flight.py) and
+appears runs `depth.preprocess_depth` on it (and, with `encode`, the policy's encoder: see flight/pilot.py) and
 publishes a `PreparedDepth` (the frame, its network image and code, or why the frame is unusable). The loop
 reads two references, both swapped atomically:
 - `latest()`: the newest raw frame seen (the supervisor's depth age, the log's /depth);
