@@ -2,9 +2,9 @@
 
 Phases (nominal): preflight -> arm -> takeoff -> avoid -> goal_reached -> hover -> land -> done.
 `FAILSAFE_TABLE` below is the complete list of reasons the vehicle brakes, holds, lands or is released, one row per
-`EventCode`, in the order the airborne step checks them (the first that fires wins): telemetry, mode, arming,
-an abort (the operator's, or a loop starved for longer than starve_land_s), battery, geofence, an EKF reset, the
-faults of the networks, the MPC and the camera. The avoid phase's per-tick overrides (`telemetry_late`,
+`EventCode`; the airborne failsafes come first, in the order the step checks them (the first that fires wins):
+telemetry, mode, arming, an abort (the operator's, or a loop starved for longer than starve_land_s), battery,
+geofence, an EKF reset, the faults of the MPC, the camera and the network. The avoid phase's per-tick overrides (`telemetry_late`,
 `loop_starved`) change what one tick flies without a phase change; the directive carries their code as
 `reason`. docs/faults.md holds the same table (a test keeps them equal) with the fault-injection tests behind it.
 
@@ -83,7 +83,8 @@ FAILSAFE_TABLE: tuple[Failsafe, ...] = (
              "BRAKE on the autopilot's position control; LAND after `brake_timeout_s`"),
     Failsafe(EventCode.MPC_FAILING, f"the MPC solver failed {MPC_FAIL_TICKS} ticks in a row (its fallback flew them; "
              "deadline misses do not count)", "latched: BRAKE on position control, LAND after `brake_timeout_s`"),
-    Failsafe(EventCode.DEPTH_INVALID, "avoid: the newest frame is not uint16 z16 of its intrinsics' size, or fewer than "
+    Failsafe(EventCode.DEPTH_INVALID, "avoid: the newest frame is not a uint16 z16 image of its intrinsics' size, is "
+             "empty, has intrinsics that are not finite or not the configured [camera]'s, or has fewer than "
              "`safety.depth_min_valid_fraction` pixels in range while the view holds ground in range (nose up in "
              "open space no data is the truth)", "BRAKE; resume after `brake_recover_s` of good frames, LAND after "
              "`brake_timeout_s`; on the ground the preflight check `depth_valid` fails"),
