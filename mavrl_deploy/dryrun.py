@@ -37,6 +37,7 @@ from mavrl_deploy.config import PACKAGE_ROOT, DroneConfig
 from mavrl_deploy.flight import FlightLoop, FlightResult, build_stack
 from mavrl_deploy.model_location import model_metadata
 from mavrl_deploy.records import EventCode
+from sim_bridge.autopilots import sim_kind_for
 
 # The sim process needs a few seconds to import, build its camera child and compile (cached) the ray caster.
 SIM_START_TIMEOUT_S = 90.0
@@ -354,7 +355,8 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
     from sim_bridge.lockstep import LockstepSim
 
     port = free_udp_port()
-    sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=("127.0.0.1", port), start_yaw_enu_rad=start_yaw_enu_rad)
+    sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=("127.0.0.1", port), start_yaw_enu_rad=start_yaw_enu_rad,
+                      autopilot=sim_kind_for(cfg.mavlink.autopilot))
     try:
         clock = LockstepClock(sim) if clock_factory is None else clock_factory(sim)
         link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{port}"), clock)
@@ -387,9 +389,11 @@ class DryRunOutput:
     sim_log_path: Path | None        # None in lockstep (the sim runs in this process)
 
 
-def _sim_command(config_path: Path, world_path: Path, listen_port: int, send_port: int, camera: str) -> list[str]:
+def _sim_command(config_path: Path, world_path: Path, listen_port: int, send_port: int, camera: str,
+                 autopilot: str = "px4") -> list[str]:
     return [sys.executable, "-m", "mavrl_deploy.cli", "sim", "--world", str(world_path), "--config", str(config_path),
-            "--listen", f"127.0.0.1:{listen_port}", "--send-to", f"127.0.0.1:{send_port}", "--camera", camera]
+            "--listen", f"127.0.0.1:{listen_port}", "--send-to", f"127.0.0.1:{send_port}", "--camera", camera,
+            "--autopilot", autopilot]
 
 
 def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, model_dir: str | Path | None = None,
@@ -422,7 +426,8 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
     clock = MonotonicClock()
     log_path = out / "flight.mcap"
     with open(sim_log, "wb") as sim_out:
-        proc = subprocess.Popen(_sim_command(config_path, world_path, sim_port, daemon_port, camera), stdout=sim_out,
+        proc = subprocess.Popen(_sim_command(config_path, world_path, sim_port, daemon_port, camera,
+                                             sim_kind_for(cfg.mavlink.autopilot)), stdout=sim_out,
                                 stderr=subprocess.STDOUT, env=env, start_new_session=True, preexec_fn=_lower_priority)
     (out / "sim.pid").write_text(f"{proc.pid}\n")     # so whoever kills this process can stop the sim too
     try:

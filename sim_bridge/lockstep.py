@@ -11,8 +11,8 @@ from __future__ import annotations
 from mavrl_deploy.clock import ManualClock
 from mavrl_deploy.config import DroneConfig
 from mavrl_deploy.records import DepthFrame
+from sim_bridge.autopilots import sim_autopilot_class
 from sim_bridge.camera_stream import CameraServer, SimDepthCamera
-from sim_bridge.px4.autopilot import SimAutopilot
 
 
 class LockstepSim:
@@ -20,10 +20,13 @@ class LockstepSim:
 
     def __init__(self, config: DroneConfig, world=None, *, listen: tuple[str, int] = ("127.0.0.1", 0),
                  send_to: tuple[str, int] | None = None, camera: bool = True, camera_address: str | None = None,
-                 seed: int | None = None, start_enu_m=None, start_yaw_enu_rad: float = 0.0) -> None:
+                 seed: int | None = None, start_enu_m=None, start_yaw_enu_rad: float = 0.0,
+                 autopilot: str = "px4") -> None:
+        """autopilot: which simulated autopilot ("px4" or "ardupilot", sim_bridge.autopilots)."""
         self.clock = ManualClock(0.0)
-        self.autopilot = SimAutopilot(config, world, clock=self.clock, listen=listen, send_to=send_to,
-                                      start_enu_m=start_enu_m, start_yaw_enu_rad=start_yaw_enu_rad, seed=seed)
+        self.autopilot = sim_autopilot_class(autopilot)(config, world, clock=self.clock, listen=listen, send_to=send_to,
+                                                        start_enu_m=start_enu_m, start_yaw_enu_rad=start_yaw_enu_rad,
+                                                        seed=seed)
         self.camera: SimDepthCamera | None = None
         self.camera_server: CameraServer | None = None
         try:

@@ -18,8 +18,8 @@ from pathlib import Path
 
 from mavrl_deploy.clock import Clock, MonotonicClock
 from mavrl_deploy.config import DroneConfig
+from sim_bridge.autopilots import sim_autopilot_class
 from sim_bridge.camera_stream import DEFAULT_CAMERA_ADDRESS, CameraServer, SimDepthCamera
-from sim_bridge.px4.autopilot import SimAutopilot
 from sim_bridge.px4.ids import DEFAULT_LISTEN, DEFAULT_SEND_TO
 
 CAMERA_START_TIMEOUT_S = 60.0  # a cold numba cache compiles the ray caster in the child first
@@ -49,14 +49,15 @@ class SimServer:
                  listen: tuple[str, int] = DEFAULT_LISTEN, send_to: tuple[str, int] | None = DEFAULT_SEND_TO,
                  camera_address: str | None = DEFAULT_CAMERA_ADDRESS, clock: Clock | None = None,
                  on_statustext=None, on_crash=None, signing_key: bytes | None = None,
-                 gcs_listen: tuple[str, int] | None = None, gcs_send_to: tuple[str, int] | None = None) -> None:
+                 gcs_listen: tuple[str, int] | None = None, gcs_send_to: tuple[str, int] | None = None,
+                 autopilot: str = "px4") -> None:
         if not (speed > 0.0 and math.isfinite(speed)):
             raise ValueError(f"SimServer: speed = {speed}; expected > 0")
         self.speed = float(speed)
         self.world = world
-        self.autopilot = SimAutopilot(config, world, clock=clock or MonotonicClock(), listen=listen, send_to=send_to,
-                                      on_statustext=on_statustext, on_crash=on_crash, signing_key=signing_key,
-                                      gcs_listen=gcs_listen, gcs_send_to=gcs_send_to)
+        self.autopilot = sim_autopilot_class(autopilot)(
+            config, world, clock=clock or MonotonicClock(), listen=listen, send_to=send_to, on_statustext=on_statustext,
+            on_crash=on_crash, signing_key=signing_key, gcs_listen=gcs_listen, gcs_send_to=gcs_send_to)
         self.camera_fps_hz = float(config.camera.fps_hz)
         self.camera_size = (config.camera.width_px, config.camera.height_px)
         self.camera_address: str | None = None

@@ -36,7 +36,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="fly against the sim in this process, stepped while the loop waits (same loop, MAVLink over "
                         "UDP, camera, MPC): deterministic, and it flies on a machine too busy for real time")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default=None,
+                   help="fly against the simulated PX4 (default) or ArduCopter; sets [mavlink] autopilot")
+    p.add_argument("--ardupilot-mode", choices=("GUIDED", "GUIDED_NOGPS"), default=None,
+                   help="ArduPilot companion mode (default: [mavlink] ardupilot_mode, GUIDED)")
     p.set_defaults(func=_run)
+
+
+def with_autopilot(cfg, autopilot: str | None, ardupilot_mode: str | None):
+    """cfg with [mavlink] autopilot / ardupilot_mode replaced where the command line gave them."""
+    import dataclasses
+
+    changes = {k: v for k, v in (("autopilot", autopilot), ("ardupilot_mode", ardupilot_mode)) if v is not None}
+    return dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, **changes)) if changes else cfg
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -52,6 +64,7 @@ def _run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     cfg = load_drone_config(args.config) if args.config else load_sim_config()
+    cfg = with_autopilot(cfg, args.autopilot, args.ardupilot_mode)
     try:
         world = load_world_arg(args.world)
     except (ValueError, OSError) as exc:

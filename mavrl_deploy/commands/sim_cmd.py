@@ -55,6 +55,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gcs-send-to", type=_hostport, default=("127.0.0.1", 14550), metavar="HOST:PORT",
                    help="where the ground-station link sends (default 127.0.0.1:14550, QGroundControl's port)")
     p.add_argument("--no-gcs", action="store_true", help="no ground-station link")
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+                   help="which autopilot the simulated drone behaves as: px4 (default) or ardupilot (ArduCopter 4.5/4.6: "
+                        "GUIDED / GUIDED_NOGPS, streams off until requested; docs/ardupilot.md)")
     cam = p.add_mutually_exclusive_group()
     cam.add_argument("--camera", default="unix:/tmp/mavrl-sim-camera.sock", metavar="ADDRESS",
                      help="camera stream address: unix:PATH or tcp:HOST:PORT (default unix:/tmp/mavrl-sim-camera.sock)")
@@ -101,7 +104,7 @@ def _run(args: argparse.Namespace) -> int:
         server = SimServer(cfg, world, speed=args.speed, listen=args.listen, send_to=args.send_to,
                            camera_address=None if args.no_camera else args.camera, on_statustext=statustext,
                            signing_key=signing_key, gcs_listen=None if args.no_gcs else args.gcs_listen,
-                           gcs_send_to=None if args.no_gcs else args.gcs_send_to)
+                           gcs_send_to=None if args.no_gcs else args.gcs_send_to, autopilot=args.autopilot)
     except OSError as exc:
         print(f"mavrl sim: {exc}", file=sys.stderr)
         return 1

@@ -51,6 +51,9 @@ class SimAutopilot(Px4Commander, Px4ModeControl, Px4Telemetry):
     CONTROL_RATE_HZ against `clock`.
     """
 
+    # PX4 sends STATUSTEXT to ground-station links only (ArduPilot: to every active link).
+    STATUSTEXT_GCS_ONLY = True
+
     def __init__(self, config: DroneConfig, world=None, clock: Clock | None = None,
                  listen: tuple[str, int] = DEFAULT_LISTEN, send_to: tuple[str, int] | None = DEFAULT_SEND_TO,
                  start_enu_m=None, start_yaw_enu_rad: float = 0.0, seed: int | None = None,
@@ -68,7 +71,7 @@ class SimAutopilot(Px4Commander, Px4ModeControl, Px4Telemetry):
                               physics_rate_hz=sim.physics_rate_hz, gust_std_m_s2=sim.gust_std_m_s2)
         self._pdt = self.quad.physics_dt_s
         self._steps_per_tick = max(1, int(round(sim.physics_rate_hz / CONTROL_RATE_HZ)))
-        self._specs = px4_params(config)
+        self._specs = self._param_specs(config)
         self.params: dict[str, float] = {k: float(v.default) for k, v in self._specs.items()}
         self._rng = np.random.default_rng(sim.seed if seed is None else seed)
         self._transport = UdpTransport(listen, send_to, signing_key)
@@ -98,6 +101,13 @@ class SimAutopilot(Px4Commander, Px4ModeControl, Px4Telemetry):
         if start_enu_m is None:
             start_enu_m = getattr(world, "start_enu_m", (0.0, 0.0, 0.0)) if world is not None else (0.0, 0.0, 0.0)
         self.reset(start_enu_m, start_yaw_enu_rad)
+
+    def _param_specs(self, config: DroneConfig) -> dict:
+        """The parameter table this autopilot emulates (a subclass emulating another autopilot has its own)."""
+        return px4_params(config)
+
+    def _default_takeoff_alt_m(self) -> float:
+        return self.params["MIS_TAKEOFF_ALT"]
 
     @property
     def signing(self) -> bool:
@@ -133,7 +143,7 @@ class SimAutopilot(Px4Commander, Px4ModeControl, Px4Telemetry):
         self._hold_yaw = float(yaw_enu_rad)
         self._takeoff_xy = tuple(self.home_enu_m[:2].tolist())
         self._vel_int = [0.0, 0.0, 0.0]
-        self._takeoff_alt_m = self.params["MIS_TAKEOFF_ALT"]
+        self._takeoff_alt_m = self._default_takeoff_alt_m()
         self._rates_sp_flu = (0.0, 0.0, 0.0)
         self._thrust_sp = 0.0
         self._q_sp = tuple(quat_from_yaw_enu(yaw_enu_rad).tolist())
@@ -304,14 +314,15 @@ class SimAutopilot(Px4Commander, Px4ModeControl, Px4Telemetry):
             other.send_raw(bytes(msg.get_msgbuf()), msg.get_msgId() == mavlink.MAVLINK_MSG_ID_STATUSTEXT, targets)
 
     def statustext(self, severity: int, text: str) -> None:
-        """STATUSTEXT to ground-station links only (PX4), in 50-character chunks."""
+        """STATUSTEXT to ground-station links only (PX4; STATUSTEXT_GCS_ONLY), in 50-character chunks."""
         self.statustexts.append((self.time_s, severity, text))
         if self.on_statustext is not None:
             self.on_statustext(severity, text)
         raw = text.encode("utf-8")
         chunks = [raw[i:i + 50] for i in range(0, max(len(raw), 1), 50)]
         for seq, chunk in enumerate(chunks):
-            self._send(mavlink.MAVLink_statustext_message(severity, chunk, self._statustext_id, seq), gcs_only=True)
+            self._send(mavlink.MAVLink_statustext_message(severity, chunk, self._statustext_id, seq),
+                       gcs_only=self.STATUSTEXT_GCS_ONLY)
         self._statustext_id = (self._statustext_id + 1) % 65536
 
     # --- message handling --------------------------------------------------------------------------

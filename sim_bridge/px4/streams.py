@@ -22,9 +22,11 @@ class StreamSchedule:
     mavlink-thread cycle)."""
 
     def __init__(self, table: list[tuple[int, float, Callable[[], object]]], tick_s: float) -> None:
-        """`table`: (message id, rate Hz, builder). All streams start together so the slower ones fall on the
-        same ticks as the fastest (one state conversion serves them all)."""
-        self.streams = [Stream(mid, 1.0 / hz, 1.0 / hz, 0.0, build) for mid, hz, build in table]
+        """`table`: (message id, rate Hz, builder); rate 0 = off until SET_MESSAGE_INTERVAL asks for it
+        (ArduPilot's default). All streams start together so the slower ones fall on the same ticks as the
+        fastest (one state conversion serves them all)."""
+        self.streams = [Stream(mid, 1.0 / hz if hz > 0 else math.inf, 1.0 / hz if hz > 0 else math.inf,
+                               0.0 if hz > 0 else math.inf, build) for mid, hz, build in table]
         self._tick_s = tick_s
         self._grid_next_s = 0.0
         self._update_grid()
@@ -42,11 +44,17 @@ class StreamSchedule:
             return False
         if interval_us == 0:
             s.period_s = s.default_period_s
+            if not math.isfinite(s.period_s):   # a stream off by default stays off
+                s.next_s = math.inf
+                self._update_grid()
+                return True
         elif interval_us < 0:
             s.period_s = math.inf
         else:
             s.period_s = max(interval_us * 1e-6, 1.0 / 500.0)
         s.next_s = now_s
+        if s.period_s < self._grid_s:   # a finer grid from now on, not from the old grid's next point
+            self._grid_next_s = min(self._grid_next_s, now_s)
         self._update_grid()
         return True
 
