@@ -41,6 +41,7 @@ from mavrl_deploy.config import AirframeConfig
 from mavrl_deploy.frames import quat_from_yaw_enu, quat_to_matrix, rates_frd_to_flu
 from mavrl_deploy.records import RateThrustCommand
 from mavrl_deploy.thrust_curve import thrust_curve_coeffs
+from sim_bridge.motor_mix import PITCH_MIX, ROLL_MIX, YAW_MIX, allocate_motors
 
 GRAVITY_M_S2 = 9.80665
 # Rate PID gains in angular-acceleration units (rad/s^2 per rad/s, per rad, per rad/s^2). With the 30 ms
@@ -63,14 +64,6 @@ _POS, _VEL, _Q, _W, _MOTORS, _INT, _GUST, _ACC = 0, 3, 6, 10, 13, 17, 20, 23
 _ON_GROUND, _T = 26, 27
 _AIR_STEPS, _SAT_STEPS, _THRUST_CMD_SUM, _THRUST_ALLOC_SUM, _PREV_SAT = 28, 29, 30, 31, 32
 _STATE_LEN = 33
-
-# X layout, PX4's quad-x numbering (1 front right, 2 rear left, 3 front left, 4 rear right), body FLU: each motor's
-# share of the roll torque (y position sign), the pitch torque (-x position sign) and the yaw reaction torque
-# (propeller spin). The rows are orthogonal, so the mixer is their transpose / 4.
-_ROLL_MIX = np.array([-1.0, 1.0, 1.0, -1.0])
-_PITCH_MIX = np.array([-1.0, 1.0, -1.0, 1.0])
-_YAW_MIX = np.array([1.0, 1.0, -1.0, -1.0])
-_THRUST_DOWN = np.array([-1.0, -1.0, -1.0, -1.0])
 
 
 @dataclass(frozen=True)
@@ -152,68 +145,6 @@ def newton_to_thrust_norm(airframe: AirframeConfig, f_n: float | np.ndarray) -> 
 
 
 @njit(cache=True)
-def _desat_gain(sp, vec, f_min, f_max):
-    """PX4 ControlAllocationSequentialDesaturation::computeDesaturationGain over the four motors."""
-    k_min, k_max = 0.0, 0.0
-    for i in range(4):
-        v = vec[i]
-        if abs(v) < 1e-9:
-            continue
-        if sp[i] < f_min:
-            k = (f_min - sp[i]) / v
-            k_min, k_max = min(k_min, k), max(k_max, k)
-        if sp[i] > f_max:
-            k = (f_max - sp[i]) / v
-            k_min, k_max = min(k_min, k), max(k_max, k)
-    return k_min + k_max
-
-
-@njit(cache=True)
-def _desaturate(sp, vec, f_min, f_max, increase_only):
-    """PX4 desaturateActuators: shift the motor setpoints along vec to bring them inside [f_min, f_max], then half
-    the remaining shift again (balancing a setpoint saturated on both sides)."""
-    gain = _desat_gain(sp, vec, f_min, f_max)
-    if increase_only and gain < 0.0:
-        return
-    for i in range(4):
-        sp[i] += gain * vec[i]
-    gain = 0.5 * _desat_gain(sp, vec, f_min, f_max)
-    if increase_only and gain < 0.0:
-        return
-    for i in range(4):
-        sp[i] += gain * vec[i]
-
-
-@njit(cache=True)
-def _allocate(sp, t_n, tx, ty, tz, arm, k_yaw, f_max):
-    """Collective thrust and body torques (FLU, N m) -> four motor thrusts (N) in sp, the way PX4's allocator does
-    with airmode off: roll/pitch first (thrust may only go down to unsaturate, then roll and pitch are cut),
-    yaw last with 15 % headroom above full thrust, then thrust down again. Returns True if a motor ends pinned
-    at 0 or f_max (a saturated allocation: the torque or thrust asked for is not what the motors give)."""
-    vr = _ROLL_MIX
-    vp = _PITCH_MIX
-    vy = _YAW_MIX
-    for i in range(4):
-        sp[i] = 0.25 * t_n + vr[i] * tx / (4.0 * arm) + vp[i] * ty / (4.0 * arm)
-    _desaturate(sp, _THRUST_DOWN, 0.0, f_max, True)
-    _desaturate(sp, vr, 0.0, f_max, False)
-    _desaturate(sp, vp, 0.0, f_max, False)
-    for i in range(4):
-        sp[i] += vy[i] * tz / (4.0 * k_yaw)
-    _desaturate(sp, vy, 0.0, 1.15 * f_max, False)
-    _desaturate(sp, _THRUST_DOWN, 0.0, f_max, True)
-    saturated = False
-    for i in range(4):
-        if sp[i] <= 1e-6 * f_max:
-            sp[i] = 0.0
-            saturated = True
-        elif sp[i] >= (1.0 - 1e-6) * f_max:
-            sp[i] = f_max
-            saturated = True
-    return saturated
-
-
-@njit(cache=True)
 def _integrate(x, cmd_w, thrust_cmd_n, prm, n_steps, dt, gust_noise, out_pos, out_speed, sp):
     """Integrate n_steps physics steps in place on state x; returns the index of a ground crash or -1."""
     mass, t_max, tau_m = prm[0], prm[1], prm[2]
@@ -232,7 +163,7 @@ def _integrate(x, cmd_w, thrust_cmd_n, prm, n_steps, dt, gust_noise, out_pos, ou
     gust_a = math.exp(-dt / gust_tc)
     gust_b = gust_std * math.sqrt(1.0 - gust_a * gust_a)
     t_cmd = min(max(thrust_cmd_n, 0.0), t_max)
-    mr, mp, my = _ROLL_MIX, _PITCH_MIX, _YAW_MIX
+    mr, mp, my = ROLL_MIX, PITCH_MIX, YAW_MIX
     for k in range(n_steps):
         wx, wy, wz = x[10], x[11], x[12]
         on_ground = x[26] > 0.5
@@ -259,7 +190,7 @@ def _integrate(x, cmd_w, thrust_cmd_n, prm, n_steps, dt, gust_noise, out_pos, ou
         ay_c -= kd1 * aly
         az_c -= kd2 * alz
         # Mixer with PX4's desaturation: what the motors are asked for, not what the rate loop wanted.
-        saturated = _allocate(sp, t_cmd, jx * ax_c + gx, jy * ay_c + gy, jz * az_c + gz, arm, k_yaw, f_max)
+        saturated = allocate_motors(sp, t_cmd, jx * ax_c + gx, jy * ay_c + gy, jz * az_c + gz, arm, k_yaw, f_max)
         if not on_ground:
             x[_AIR_STEPS] += 1.0
             x[_THRUST_CMD_SUM] += t_cmd
