@@ -20,27 +20,31 @@ measures (flight/guards.py: depth verdict, MPC failure streak, starvation).
 
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from mavrl_deploy.config import CameraConfig, FlightConfig, SafetyConfig
-from mavrl_deploy.depth import ground_in_range
+from mavrl_deploy.config import FlightConfig, SafetyConfig
+from mavrl_deploy.preflight import preflight_checks
 from mavrl_deploy.records import (  # Phase, EventCode, SupervisorEvent: the supervisor's vocabulary, from here too
-    CameraIntrinsics,
-    DepthFrame,
     EventCode,
     Phase,
     SupervisorEvent,
-    Telemetry,
+)
+from mavrl_deploy.supervisor_io import (
+    ALLOWED_TRANSITIONS,
+    COMMANDING,
+    TERMINAL,
+    Action,
+    Directive,
+    PreflightCheck,
+    SupervisorInputs,
+    SupervisorOutput,
+    frozen_array,
+    name_of,
 )
 
-# MAV_STATE values that mean the autopilot itself is in trouble (MAVLink common.xml).
-_MAV_STATE_CRITICAL_OR_WORSE = (5, 6, 7, 8)
-# EXTENDED_SYS_STATE.landed_state values (MAV_LANDED_STATE).
-_ON_GROUND, _UNDEFINED = 1, 0
 # Telemetry older than this (several LOCAL_POSITION_NED periods) makes the avoid phase brake on the
 # autopilot's position controller until telemetry_stale_s releases (or the telemetry is fresh again).
 TELEMETRY_LATE_S = 0.15
@@ -127,265 +131,6 @@ def failsafe_table_markdown() -> str:
     return "\n".join(rows) + "\n"
 
 
-TERMINAL = frozenset({Phase.DONE, Phase.RELEASED, Phase.ABORTED})
-# Phases in which we stream setpoints in the companion mode.
-COMMANDING = frozenset({Phase.TAKEOFF, Phase.AVOID, Phase.GOAL_REACHED, Phase.HOVER, Phase.BRAKE})
-
-ALLOWED_TRANSITIONS = frozenset({
-    (Phase.PREFLIGHT, Phase.ARM), (Phase.PREFLIGHT, Phase.ABORTED),
-    (Phase.ARM, Phase.TAKEOFF), (Phase.ARM, Phase.ABORTED),
-    (Phase.TAKEOFF, Phase.AVOID), (Phase.TAKEOFF, Phase.BRAKE), (Phase.TAKEOFF, Phase.LAND),
-    (Phase.TAKEOFF, Phase.RELEASED),
-    (Phase.AVOID, Phase.GOAL_REACHED), (Phase.AVOID, Phase.HOVER), (Phase.AVOID, Phase.BRAKE),
-    (Phase.AVOID, Phase.LAND), (Phase.AVOID, Phase.RELEASED),
-    (Phase.GOAL_REACHED, Phase.HOVER), (Phase.GOAL_REACHED, Phase.BRAKE), (Phase.GOAL_REACHED, Phase.LAND),
-    (Phase.GOAL_REACHED, Phase.RELEASED),
-    (Phase.HOVER, Phase.LAND), (Phase.HOVER, Phase.BRAKE), (Phase.HOVER, Phase.RELEASED),
-    (Phase.BRAKE, Phase.AVOID), (Phase.BRAKE, Phase.TAKEOFF), (Phase.BRAKE, Phase.LAND), (Phase.BRAKE, Phase.RELEASED),
-    (Phase.LAND, Phase.DONE), (Phase.LAND, Phase.RELEASED),
-})
-
-
-class Action(str, enum.Enum):
-    """What the flight loop should command this tick."""
-
-    NONE = "none"          # send no setpoints (heartbeat only)
-    ARM = "arm"            # stream neutral setpoints, switch to the companion mode, then arm
-    TAKEOFF = "takeoff"    # climb to target_pos_enu_m, yaw held at target_yaw_enu_rad
-    POLICY = "policy"      # the policy flies towards goal_enu_m through the MPC
-    BRAKE = "brake"        # kill the horizontal velocity, hold the altitude of target_pos_enu_m
-    HOLD = "hold"          # hover at target_pos_enu_m
-    LAND = "land"          # switch the autopilot to its land mode; stop streaming once it is accepted
-    RELEASE = "release"    # stop sending setpoints now
-    BRAKE_IN_PLACE = "brake_in_place"  # avoid phase, no fresh state: zero velocity on the autopilot's own estimate
-    #                                    (no position, no yaw); the policy keeps its schedule
-    STARVED_HOLD = "starved_hold"      # avoid phase, the loop starved: brake on position control, then hold where
-    #                                    stopped; neither the policy nor the MPC runs
-
-
-@dataclass(frozen=True)
-class Directive:
-    action: Action
-    target_pos_enu_m: np.ndarray | None = None
-    target_yaw_enu_rad: float | None = None
-    goal_enu_m: np.ndarray | None = None
-    position_control: bool = False      # the MPC is unhealthy: fly TAKEOFF/BRAKE/HOLD with the autopilot's
-    #                                     position controller (SET_POSITION_TARGET_LOCAL_NED) instead
-    floor_enu_m: float | None = None    # BRAKE / HOLD / STARVED_HOLD: no altitude target below this (ENU z)
-    probe_policy: bool = False          # BRAKE / HOLD: keep stepping the policy at its rate (to see it healthy)
-    reason: EventCode | None = None     # why an avoid-phase tick does not fly the policy (BRAKE_IN_PLACE, STARVED_HOLD)
-
-
-@dataclass(frozen=True)
-class SupervisorInputs:
-    """One tick's view. `telemetry` is None before the first heartbeat; `depth_t_s` the exposure stamp of
-    the newest depth frame (flight clock); `command_error` says why the autopilot refused a mode or arming
-    command the flight loop sent for Action.ARM. The flight loop's guards (flight/guards.py) measure the rest."""
-
-    now_s: float
-    telemetry: Telemetry | None
-    depth_t_s: float | None = None
-    policy_ok: bool = True
-    mpc_ok: bool = True
-    command_error: str | None = None
-    depth_problem: str | None = None     # why the newest depth frame cannot be flown on (depth_frame_problem)
-    frame_shift_enu_m: np.ndarray | None = None   # the autopilot's local frame moved by this since the last step
-    #                                               (an EKF reset: estimator.Estimator.pop_reset_jump)
-    mpc_problem: str | None = None        # the MPC solver keeps failing (the flight loop flew its fallback so far)
-    mpc_fail_streak: int = 0              # MPC solver failures in a row (its fallback flew them), deadlines apart
-    mpc_fail_reason: str = ""             # the last one's reason
-    estimate_ok: bool = True              # the estimator has a state at now_s
-    starved_since_s: float | None = None  # the loop has been starved of CPU since then (None: it is not)
-
-
-@dataclass(frozen=True)
-class SupervisorOutput:
-    phase: Phase
-    directive: Directive
-    events: tuple[SupervisorEvent, ...]     # what happened in this step
-
-
-@dataclass(frozen=True)
-class PreflightCheck:
-    name: str
-    ok: bool
-    detail: str
-
-
-def _name(value) -> str:
-    return str(getattr(value, "name", value))
-
-
-def _frozen(values) -> np.ndarray:
-    """A read-only copy: directives hand these arrays to the flight loop."""
-    a = np.array(values, dtype=float)
-    a.flags.writeable = False
-    return a
-
-
-# --- depth frames -----------------------------------------------------------------------------------
-
-# The valid-pixel count looks at every DEPTH_SAMPLE_STRIDE-th row and column (848x480 -> 25k pixels, ~30 us).
-DEPTH_SAMPLE_STRIDE = 4
-
-
-# A frame's intrinsics may differ this much from the configured camera's (relative focal length; principal point
-# as a fraction of the image size): a unit's own calibration against a template, not another mode or camera.
-INTRINSICS_TOLERANCE = 0.05
-
-
-def _intrinsics_problem(intr, expected, scales: tuple[int, ...]) -> str | None:
-    """Why a frame's intrinsics are not the configured camera's (at one of the decimation `scales`), or None."""
-    k = (intr.width_px, intr.height_px, intr.fx_px, intr.fy_px, intr.cx_px, intr.cy_px)
-    if not all(isinstance(v, (int, float, np.integer, np.floating)) and math.isfinite(v) for v in k):
-        return f"intrinsics {k} are not all finite numbers"
-    if min(intr.width_px, intr.height_px, intr.fx_px, intr.fy_px) <= 0:
-        return f"intrinsics {k} have a non-positive size or focal length"
-    if expected is None:
-        return None
-    tol = INTRINSICS_TOLERANCE
-    for m in scales:
-        if (abs(intr.width_px * m - expected.width_px) <= 4 * m and abs(intr.height_px * m - expected.height_px) <= 4 * m
-                and abs(intr.fx_px * m - expected.fx_px) <= tol * expected.fx_px
-                and abs(intr.fy_px * m - expected.fy_px) <= tol * expected.fy_px
-                and abs(intr.cx_px * m - expected.cx_px) <= tol * expected.width_px
-                and abs(intr.cy_px * m - expected.cy_px) <= tol * expected.height_px):
-            return None
-    at = "" if scales == (1,) else f" (or decimated by {', '.join(str(m) for m in scales if m != 1)})"
-    return (f"{intr.width_px}x{intr.height_px} fx {intr.fx_px:.6g} fy {intr.fy_px:.6g} cx {intr.cx_px:.6g} "
-            f"cy {intr.cy_px:.6g} is not the configured [camera] {expected.width_px}x{expected.height_px} fx "
-            f"{expected.fx_px:.6g} fy {expected.fy_px:.6g} cx {expected.cx_px:.6g} cy {expected.cy_px:.6g}{at}")
-
-
-def depth_frame_problem(frame, depth_min_m: float, depth_max_m: float, min_valid_fraction: float,
-                        expected=None, scales: tuple[int, ...] = (1,)) -> str | None:
-    """Why a DepthFrame cannot be flown on, or None if it can.
-
-    Unusable: depth_mm not a 2-D uint16 z16 image (a float stream, NaN or not), intrinsics that are not finite
-    and positive, an image not of its intrinsics' size or empty, intrinsics that are not the configured
-    camera's (`expected`, a CameraIntrinsics, at one of the decimation factors `scales`; within
-    INTRINSICS_TOLERANCE), or fewer than min_valid_fraction of its (sampled) pixels holding a depth within
-    [depth_min_m, depth_max_m].
-    Why the last: the network reads "no data" as far (depth.py's invalid = "far"), so a camera that returns
-    all zeros (unplugged emitter, blinded, firmware fault) or only out-of-range values (a covered lens) would
-    look like open space; a working D435i near the ground always sees some ground within range.
-    """
-    d = getattr(frame, "depth_mm", None)       # any object may arrive from a camera driver: checked here
-    seq = getattr(frame, "seq", "?")
-    if not isinstance(d, np.ndarray):
-        return f"frame {seq}: depth_mm is a {type(d).__name__}, not an image"
-    if d.dtype != np.uint16:
-        bad = ""
-        if d.dtype.kind in "fc":
-            n = int(np.count_nonzero(~np.isfinite(d)))
-            bad = f" with {n} non-finite pixels" if n else ""
-        return f"frame {seq}: depth is {d.dtype}{bad}; expected uint16 z16 millimetres (0 = no data)"
-    if d.ndim != 2:
-        return f"frame {seq}: depth image {d.shape} is not 2-D"
-    intr = getattr(frame, "intrinsics", None)
-    if intr is None or not all(hasattr(intr, a) for a in ("width_px", "height_px", "fx_px", "fy_px", "cx_px", "cy_px")):
-        return f"frame {seq}: no camera intrinsics"
-    problem = _intrinsics_problem(intr, None, scales)
-    if problem is not None:
-        return f"frame {seq}: {problem}"
-    want = (intr.height_px, intr.width_px)
-    if d.shape != want:
-        return f"frame {seq}: depth image {d.shape}; expected {want} from its intrinsics"
-    if d.size == 0:
-        return f"frame {seq}: depth image {d.shape} is empty"
-    problem = _intrinsics_problem(intr, expected, scales)
-    if problem is not None:
-        return f"frame {seq}: {problem}"
-    if min_valid_fraction <= 0.0:
-        return None
-    sample = d[::DEPTH_SAMPLE_STRIDE, ::DEPTH_SAMPLE_STRIDE]
-    lo = max(1, int(math.ceil(depth_min_m * 1000.0)))
-    hi = int(math.floor(depth_max_m * 1000.0))
-    valid = np.count_nonzero((sample >= lo) & (sample <= hi)) / sample.size
-    if valid < min_valid_fraction:
-        zeros = np.count_nonzero(sample == 0) / sample.size
-        return (f"frame {seq}: {valid:.1%} of pixels hold a depth in [{depth_min_m}, {depth_max_m}] m "
-                f"(limit {min_valid_fraction:.1%}; {zeros:.0%} no data): the camera sees nothing usable")
-    return None
-
-
-def depth_verdict(frame: DepthFrame, phase: Phase, telemetry: Telemetry | None, camera: CameraConfig,
-                  safety: SafetyConfig, expected: CameraIntrinsics | None = None,
-                  scales: tuple[int, ...] = (1,)) -> str | None:
-    """Why a newly arrived frame cannot be flown on in `phase`, or None: the supervisor's `depth_problem` input.
-    expected / scales: the configured camera's intrinsics and decimation factors (depth_frame_problem).
-
-    On the ground, climbing and landing an empty view is normal (a camera a few cm above flat ground sees
-    nothing in range): only the frame's format is checked there; its content while the policy flies (and
-    brakes, to see it healthy again). No data is the truth, not a fault, when the view holds no ground to see:
-    nose up in open space the ground leaves the range (the geometry is asked only about a frame short of
-    valid pixels: most frames are not)."""
-    frac = safety.depth_min_valid_fraction if phase in (Phase.AVOID, Phase.BRAKE) else 0.0
-    problem = depth_frame_problem(frame, camera.depth_min_m, camera.depth_max_m, frac, expected, scales)
-    if problem is not None and frac > 0.0 and telemetry is not None \
-            and depth_frame_problem(frame, camera.depth_min_m, camera.depth_max_m, 0.0, expected, scales) is None \
-            and not ground_in_range(telemetry.pos_enu_m, telemetry.q_enu_flu, camera):
-        return None
-    return problem
-
-
-# --- preflight --------------------------------------------------------------------------------------
-
-
-def preflight_checks(inp: SupervisorInputs, safety: SafetyConfig, flight: FlightConfig,
-                     goal_enu_m: np.ndarray) -> tuple[PreflightCheck, ...]:
-    """Every check that must pass before arming, in one place."""
-    tm = inp.telemetry
-    now = inp.now_s
-    checks: list[PreflightCheck] = []
-
-    def add(name: str, ok: bool, detail: str) -> None:
-        checks.append(PreflightCheck(name, bool(ok), detail))
-
-    if tm is None:
-        add("telemetry", False, "no autopilot heartbeat yet")
-        return tuple(checks)
-    age = tm.age_s(now)
-    add("telemetry", age <= safety.telemetry_stale_s,
-        f"position/attitude {age:.2f} s old (limit {safety.telemetry_stale_s} s)")
-    pos_ok = tm.pos_valid and bool(np.all(np.isfinite(tm.pos_enu_m)))
-    add("position", pos_ok, "local position valid" if pos_ok else "no finite LOCAL_POSITION_NED yet")
-    add("home", tm.home_valid, "home position known" if tm.home_valid
-        else "no HOME_POSITION yet (PX4 sends local position before its estimate is valid)")
-    add("mode", tm.mode.autopilot in ("px4", "ardupilot"), f"autopilot {tm.autopilot}, mode {tm.mode.name}")
-    add("autopilot_health", tm.system_status not in _MAV_STATE_CRITICAL_OR_WORSE,
-        f"system_status {tm.system_status}")
-    add("on_ground", int(tm.landed_state) in (_ON_GROUND, _UNDEFINED), f"landed_state {_name(tm.landed_state)}")
-    add(EventCode.DISARMED, not tm.armed, "disarmed" if not tm.armed else "already armed: someone else is flying it")
-    v, pct = tm.battery_v, tm.battery_pct
-    if math.isnan(v) and math.isnan(pct):
-        add("battery", False, "battery unknown (no SYS_STATUS voltage or charge)")
-    else:
-        low = (not math.isnan(v) and v < safety.battery_low_v) or (not math.isnan(pct) and pct < safety.battery_low_pct)
-        add("battery", not low, f"{v:.2f} V, {pct:.0f} % (land below {safety.battery_low_v} V or {safety.battery_low_pct} %)")
-    depth_age = math.inf if inp.depth_t_s is None else now - inp.depth_t_s
-    add("depth", depth_age <= safety.depth_stale_s, f"newest depth frame {depth_age:.2f} s old "
-        f"(limit {safety.depth_stale_s} s)")
-    add("depth_valid", inp.depth_problem is None, "depth frame usable" if inp.depth_problem is None
-        else inp.depth_problem)
-    add("policy", inp.policy_ok, "policy output finite" if inp.policy_ok else "policy output not finite")
-    add("mpc", inp.mpc_ok, "MPC output finite" if inp.mpc_ok else "MPC output not finite")
-    alt_ok = safety.geofence_min_alt_m <= flight.mission_altitude_m <= safety.geofence_max_alt_m
-    add("mission_altitude", alt_ok, f"mission altitude {flight.mission_altitude_m} m {'within' if alt_ok else 'OUTSIDE'} "
-        f"the fence [{safety.geofence_min_alt_m}, {safety.geofence_max_alt_m}] m")
-    goal = np.asarray(goal_enu_m, dtype=float)
-    if pos_ok and goal.shape == (3,) and np.all(np.isfinite(goal)):
-        d = float(np.linalg.norm(goal[:2] - tm.pos_enu_m[:2]))
-        up = float(goal[2] - tm.pos_enu_m[2])
-        in_fence = d <= safety.geofence_radius_m and safety.geofence_min_alt_m <= up <= safety.geofence_max_alt_m
-        add("goal_in_fence", in_fence, f"goal {d:.1f} m away (fence {safety.geofence_radius_m} m), {up:.1f} m up "
-            f"(fence [{safety.geofence_min_alt_m}, {safety.geofence_max_alt_m}] m): "
-            f"{'inside' if in_fence else 'OUTSIDE'} the fence")
-    else:
-        add("goal_in_fence", False, f"goal {goal.tolist()} is not a finite (E, N, U) point or no position yet")
-    return tuple(checks)
-
-
 # --- the state machine ------------------------------------------------------------------------------
 
 
@@ -396,7 +141,7 @@ class Supervisor:
                  auto_start: bool = False) -> None:
         self.safety = safety
         self.flight = flight
-        self.goal_enu_m = _frozen(goal_enu_m)
+        self.goal_enu_m = frozen_array(goal_enu_m)
         self.phase = Phase.PREFLIGHT
         self.events: list[SupervisorEvent] = []
         self._step_events: list[SupervisorEvent] = []
@@ -513,7 +258,7 @@ class Supervisor:
                 self._event(Phase.PREFLIGHT, EventCode.PREFLIGHT_OK, "all preflight checks pass")
         tm = inp.telemetry
         if not failing and self._start_requested:
-            self._origin = _frozen(tm.pos_enu_m)
+            self._origin = frozen_array(tm.pos_enu_m)
             self._yaw = float(tm.yaw_enu_rad)
             self._go(Phase.ARM, EventCode.PREFLIGHT_OK, f"preflight passed at ENU {np.round(self._origin, 2).tolist()}; arming")
         elif self._now - self._phase_t0 > self.safety.preflight_timeout_s:
@@ -531,7 +276,7 @@ class Supervisor:
             age = math.inf if tm is None else tm.age_s(self._now)
             self._go(Phase.ABORTED, EventCode.TELEMETRY_STALE, f"no telemetry for {age:.2f} s while arming")
         elif tm.armed and tm.mode.is_companion:
-            self._takeoff_target = _frozen(self._origin + np.array([0.0, 0.0, self.flight.mission_altitude_m]))
+            self._takeoff_target = frozen_array(self._origin + np.array([0.0, 0.0, self.flight.mission_altitude_m]))
             self._go(Phase.TAKEOFF, EventCode.ARMED, f"armed in {tm.mode.name}; climbing to "
                      f"{self.flight.mission_altitude_m} m")
         elif self._now - self._phase_t0 > self.safety.arm_timeout_s:
@@ -556,7 +301,7 @@ class Supervisor:
             return
         if not tm.armed:
             if self.phase == Phase.LAND:
-                self._go(Phase.DONE, EventCode.LANDED, f"landed and disarmed ({_name(tm.landed_state)})")
+                self._go(Phase.DONE, EventCode.LANDED, f"landed and disarmed ({name_of(tm.landed_state)})")
             else:
                 self._go(Phase.RELEASED, EventCode.DISARMED,
                          f"the vehicle disarmed during {self.phase.value}; stopped commanding")
@@ -633,7 +378,7 @@ class Supervisor:
         s = self.safety
         speed = float(np.linalg.norm(tm.vel_enu_m_s[:2]))
         if self._brake_stopped_at is None and speed < s.brake_speed_m_s:
-            self._brake_stopped_at = _frozen([tm.pos_enu_m[0], tm.pos_enu_m[1], self._brake_entry[2]])
+            self._brake_stopped_at = frozen_array([tm.pos_enu_m[0], tm.pos_enu_m[1], self._brake_entry[2]])
         if self._brake_then_land:
             if self._brake_stopped_at is not None:
                 self._go(Phase.LAND, EventCode.STOPPED, f"stopped ({speed:.2f} m/s) after the geofence breach; landing")
@@ -661,11 +406,11 @@ class Supervisor:
         d = np.asarray(shift, dtype=float).reshape(-1)
         if d.shape != (3,) or not np.all(np.isfinite(d)):
             return
-        self.goal_enu_m = _frozen(self.goal_enu_m + d)
+        self.goal_enu_m = frozen_array(self.goal_enu_m + d)
         for name in ("_origin", "_takeoff_target", "_hold_pos", "_brake_entry", "_brake_stopped_at"):
             p = getattr(self, name)
             if p is not None:
-                setattr(self, name, _frozen(p + d))
+                setattr(self, name, frozen_array(p + d))
         self._frame_reset = (f"the autopilot's position estimate jumped by {np.round(d, 2).tolist()} m "
                              f"({float(np.linalg.norm(d)):.2f} m, an EKF reset); goal, fence origin and hold points "
                              "moved with it")
@@ -695,7 +440,7 @@ class Supervisor:
     def _enter_brake(self, tm, code: EventCode, reason: str, then_land: bool) -> None:
         if self.phase != Phase.BRAKE:
             self._brake_resume = self.phase if self.phase in (Phase.AVOID, Phase.TAKEOFF) else Phase.AVOID
-            self._brake_entry = _frozen(tm.pos_enu_m)
+            self._brake_entry = frozen_array(tm.pos_enu_m)
             self._brake_stopped_at = None
             self._hold_yaw = float(tm.yaw_enu_rad)
         self._brake_then_land = then_land
@@ -707,7 +452,7 @@ class Supervisor:
         self._go(Phase.BRAKE, code, reason)
 
     def _set_hold(self, tm) -> None:
-        self._hold_pos = _frozen(tm.pos_enu_m)
+        self._hold_pos = frozen_array(tm.pos_enu_m)
         self._hold_yaw = float(tm.yaw_enu_rad)
 
     def _battery_low(self, tm) -> str | None:

@@ -15,8 +15,8 @@ import pytest
 
 from mavrl_deploy.config import CameraConfig
 from mavrl_deploy.depth import DEFAULT_SPEC
+from mavrl_deploy.depth_checks import depth_frame_problem
 from mavrl_deploy.records import CameraIntrinsics, DepthFrame
-from mavrl_deploy.safety import depth_frame_problem
 from mavrl_deploy.sensors.stamps import FUTURE_TOLERANCE_S, StampCheck
 from mavrl_deploy.sensors.worker import DepthWorker
 

@@ -13,7 +13,7 @@ import pytest
 from test_flight import build_models, load_parts, mission_goal, small_config
 
 from mavrl_deploy.flightlog.reader import FlightLogReader
-from mavrl_deploy.safety import Phase
+from mavrl_deploy.records import Phase
 
 pytestmark = pytest.mark.integration
 INJECT_AFTER_S = 1.0       # into the avoid phase

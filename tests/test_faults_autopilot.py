@@ -20,7 +20,7 @@ from test_faults_harness import assert_safe_end, build_models, fly_faulted, load
 
 from mavrl_deploy.flightlog.format import MPC_SETPOINT_KINDS
 from mavrl_deploy.flightlog.reader import FlightLogReader
-from mavrl_deploy.safety import Phase
+from mavrl_deploy.records import Phase
 
 pytestmark = pytest.mark.integration
 

@@ -21,8 +21,7 @@ import numpy as np
 import pytest
 from test_faults_harness import assert_safe_end, build_models, fly_faulted, report, small_config
 
-from mavrl_deploy.records import DepthFrame
-from mavrl_deploy.safety import Phase
+from mavrl_deploy.records import DepthFrame, Phase
 
 pytestmark = pytest.mark.integration
 GARBAGE_S = 0.8        # each garbage episode

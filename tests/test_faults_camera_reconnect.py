@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 from test_faults_harness import assert_safe_end, build_models, fly_faulted, report, small_config
 
-from mavrl_deploy.safety import Phase
+from mavrl_deploy.records import Phase
 
 pytestmark = pytest.mark.integration
 OUTAGE_S = 1.5

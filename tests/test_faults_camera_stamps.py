@@ -17,8 +17,7 @@ import numpy as np
 import pytest
 from test_faults_harness import assert_safe_end, build_models, fly_faulted, small_config
 
-from mavrl_deploy.records import CameraIntrinsics
-from mavrl_deploy.safety import Phase
+from mavrl_deploy.records import CameraIntrinsics, Phase
 
 pytestmark = pytest.mark.integration
 

@@ -25,7 +25,7 @@ from test_faults_harness import assert_safe_end, build_models, fly_faulted, repo
 from mavrl_deploy import frames
 from mavrl_deploy.attitude_target import attitude_lead_s, attitude_target_enu_flu
 from mavrl_deploy.config import load_sim_config
-from mavrl_deploy.safety import Phase
+from mavrl_deploy.records import Phase
 
 pytestmark = pytest.mark.integration
 

@@ -33,7 +33,7 @@ from pymavlink.dialects.v20 import common as mavlink  # noqa: E402
 from test_flight import build_models, load_parts, mission_goal, small_config  # noqa: E402
 
 from mavrl_deploy.flightlog.reader import FlightLogReader  # noqa: E402
-from mavrl_deploy.safety import Phase  # noqa: E402
+from mavrl_deploy.records import Phase  # noqa: E402
 
 INJECT_AFTER_S = 1.0        # into the avoid phase, as tests/test_failsafes.py
 RESULTS_ENV = "MAVRL_FAULT_TIMES"   # if set: a file that fault tests append their `name=value` lines to

@@ -21,7 +21,7 @@ from test_faults_harness import assert_safe_end, build_models, fly_faulted, miss
 
 from mavrl_deploy.estimator import Estimator
 from mavrl_deploy.flightlog.reader import FlightLogReader
-from mavrl_deploy.safety import Phase
+from mavrl_deploy.records import Phase
 
 JUMP_ENU_M = np.array([4.0, -3.0, 0.0])      # east 4 m, south 3 m: 5 m, far beyond reset_jump_m and the goal tolerance
 

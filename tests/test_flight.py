@@ -191,7 +191,7 @@ def empty_world():
 @pytest.mark.integration
 def test_lockstep_mission_takeoff_goal_land_and_log(flight_models, empty_world, tmp_path):
     from mavrl_deploy.dryrun import fly_lockstep, summarize
-    from mavrl_deploy.safety import Phase
+    from mavrl_deploy.records import Phase
 
     cfg = small_config()
     policy, mpc = load_parts(cfg, flight_models["goal"])
@@ -230,7 +230,7 @@ def test_lockstep_mission_takeoff_goal_land_and_log(flight_models, empty_world, 
 def test_arming_streams_setpoints_first_and_abort_lands(flight_models, empty_world, tmp_path):
     """docs/px4.md: setpoints stream ~1.5 s before OFFBOARD + arm; an abort mid-avoid lands (SIGTERM's path)."""
     from mavrl_deploy.dryrun import fly_lockstep
-    from mavrl_deploy.safety import Phase
+    from mavrl_deploy.records import Phase
 
     cfg = small_config()
     policy, mpc = load_parts(cfg, flight_models["goal"])
@@ -286,7 +286,8 @@ def test_takeoff_turns_towards_the_goal():
     """Training starts within +-45 deg of the goal's bearing (sim_bridge/env.py), so the take-off yaws to face it."""
     from mavrl_deploy.flight import LoopCounters
     from mavrl_deploy.flight.actuate import Actuator
-    from mavrl_deploy.safety import Action, Directive, Phase
+    from mavrl_deploy.records import Phase
+    from mavrl_deploy.supervisor_io import Action, Directive
 
     class Recorder:
         def __init__(self):

@@ -31,8 +31,7 @@ from mavrl_deploy.flightlog.schemas import SCHEMAS, TOPICS
 from mavrl_deploy.flightlog.writer import FlightLogWriter
 from mavrl_deploy.mavlink.modes import LandedState, decode_mode
 from mavrl_deploy.mavlink.telemetry import Telemetry
-from mavrl_deploy.records import D435I_640X480, D435I_848X480, DepthFrame, PolicyAction, RateThrustCommand
-from mavrl_deploy.safety import Phase, SupervisorEvent
+from mavrl_deploy.records import D435I_640X480, D435I_848X480, DepthFrame, Phase, PolicyAction, RateThrustCommand, SupervisorEvent
 
 CFG = replace(LoggingConfig(), depth_rate_hz=30.0, recon_rate_hz=10.0)
 

@@ -224,7 +224,7 @@ def camera_frames(draw):
 
 def test_fuzzed_camera_frames_never_kill_the_client_and_never_fly_a_bad_frame(tmp_path):
     from mavrl_deploy.depth import DEFAULT_SPEC
-    from mavrl_deploy.safety import depth_frame_problem
+    from mavrl_deploy.depth_checks import depth_frame_problem
     from mavrl_deploy.sensors.sim import SimCameraSource
     from mavrl_deploy.sensors.worker import DepthWorker
 

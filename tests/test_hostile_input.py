@@ -41,8 +41,7 @@ from mavrl_deploy.mavlink.link import MavlinkLink  # noqa: E402
 from mavrl_deploy.mavlink.modes import LandedState, decode_mode  # noqa: E402
 from mavrl_deploy.mavlink.telemetry import Telemetry  # noqa: E402
 from mavrl_deploy.mavlink.wire import mavlink  # noqa: E402
-from mavrl_deploy.records import CameraIntrinsics, DepthFrame, RateThrustCommand  # noqa: E402
-from mavrl_deploy.safety import Phase, SupervisorEvent  # noqa: E402
+from mavrl_deploy.records import CameraIntrinsics, DepthFrame, Phase, RateThrustCommand, SupervisorEvent  # noqa: E402  # noqa: E402
 from sim_bridge.px4.autopilot import SimAutopilot  # noqa: E402
 from sim_bridge.px4.modes import MODE_LOITER, MODE_OFFBOARD, MODE_POSCTL, px4_custom_mode  # noqa: E402
 

@@ -20,7 +20,7 @@ from mavrl_deploy.dryrun import LockstepClock
 from mavrl_deploy.flight import StarvationMonitor
 from mavrl_deploy.flightlog.format import MPC_SETPOINT_KINDS
 from mavrl_deploy.flightlog.reader import FlightLogReader
-from mavrl_deploy.safety import Phase
+from mavrl_deploy.records import Phase
 
 DELAY_S = 0.03           # every tick held 30 ms: 3 periods at 100 Hz, the loop manages ~33 Hz
 

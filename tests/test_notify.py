@@ -100,7 +100,7 @@ def test_loop_feeds_watchdog_and_stops_when_stalled(flight_models, sim_server, t
     from mavrl_deploy.dryrun import load_policy_and_mpc
     from mavrl_deploy.flight import build_stack
     from mavrl_deploy.flightlog.writer import FlightLogWriter
-    from mavrl_deploy.safety import Phase
+    from mavrl_deploy.records import Phase
     from mavrl_deploy.sensors.sim import SimCameraSource, telemetry_boot_offset
     from mavrl_deploy.systemd_notify import SystemdNotifier
 

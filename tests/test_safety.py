@@ -15,15 +15,10 @@ from mavrl_deploy import frames
 from mavrl_deploy.config import FlightConfig, SafetyConfig
 from mavrl_deploy.mavlink.modes import LandedState, decode_mode
 from mavrl_deploy.mavlink.telemetry import Telemetry
-from mavrl_deploy.safety import (
-    ALLOWED_TRANSITIONS,
-    TERMINAL,
-    Action,
-    Phase,
-    Supervisor,
-    SupervisorInputs,
-    preflight_checks,
-)
+from mavrl_deploy.preflight import preflight_checks
+from mavrl_deploy.records import Phase
+from mavrl_deploy.safety import Supervisor
+from mavrl_deploy.supervisor_io import ALLOWED_TRANSITIONS, TERMINAL, Action, SupervisorInputs
 
 SAFETY = SafetyConfig()
 FLIGHT = FlightConfig()

@@ -258,7 +258,7 @@ def fly_lockstep_from(cfg, world, goal_enu_m, policy, mpc, log_path: Path, start
 
 def run_trial_full(spec: TrialSpec, keep_trajectory: bool = True) -> TrialResult:
     """One trial through the deployment stack in lockstep (see the module docstring)."""
-    from mavrl_deploy.safety import Phase
+    from mavrl_deploy.records import Phase
     from sim_bridge.world.sdf import distance_to_obstacles
 
     _threads()

@@ -71,7 +71,7 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.model_location import describe_model, model_dir_for, model_metadata
     from mavrl_deploy.mpc.controller import AccelMpc
     from mavrl_deploy.policy import OnnxPolicy
-    from mavrl_deploy.safety import Phase
+    from mavrl_deploy.records import Phase
     from mavrl_deploy.systemd_notify import SystemdNotifier
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")

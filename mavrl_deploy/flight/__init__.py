@@ -15,7 +15,8 @@ from mavrl_deploy.flight.guards import SPEED_LIMIT_DECEL_M_S2, StarvationMonitor
 from mavrl_deploy.flight.loop import FlightLoop
 from mavrl_deploy.flight.stack import build_stack
 from mavrl_deploy.flight.stats import FlightResult, LoopCounters, LoopStats
-from mavrl_deploy.safety import COMMANDING, FLOOR_MARGIN_M, MPC_FAIL_TICKS, TELEMETRY_LATE_S
+from mavrl_deploy.safety import FLOOR_MARGIN_M, MPC_FAIL_TICKS, TELEMETRY_LATE_S
+from mavrl_deploy.supervisor_io import COMMANDING
 
 __all__ = ["ARM_RETRIES", "ARM_RETRY_S", "ARM_STREAM_S", "COMMANDING", "FLOOR_MARGIN_M", "FlightLoop", "FlightResult",
            "LAND_RETRY_S", "LoopCounters", "LoopStats", "MPC_FAIL_TICKS", "SPEED_LIMIT_DECEL_M_S2", "StarvationMonitor",

@@ -22,7 +22,7 @@ from mavrl_deploy.flight.pilot import Pilot
 from mavrl_deploy.flight.ports import FlightLog, Link
 from mavrl_deploy.flight.stats import LoopCounters
 from mavrl_deploy.records import Phase, PositionTarget, RateThrustCommand, StateEstimate, Telemetry
-from mavrl_deploy.safety import Action, Directive
+from mavrl_deploy.supervisor_io import Action, Directive
 
 
 class Actuator:

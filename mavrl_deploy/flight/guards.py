@@ -15,8 +15,8 @@ import math
 import numpy as np
 
 from mavrl_deploy.config import DroneConfig, FlightConfig
+from mavrl_deploy.depth_checks import depth_verdict
 from mavrl_deploy.records import CameraIntrinsics, DepthFrame, Phase, PolicyAction, StateEstimate, Telemetry
-from mavrl_deploy.safety import depth_verdict
 
 log = logging.getLogger(__name__)
 

@@ -28,8 +28,9 @@ from mavrl_deploy.flight.realtime import IdleWait, RealtimeSection, TickGate, co
 from mavrl_deploy.flight.service import ServiceHeartbeat
 from mavrl_deploy.flight.stats import FlightResult, LoopCounters, TrajectoryRecorder
 from mavrl_deploy.records import EventCode, Phase, StateEstimate, Telemetry
-from mavrl_deploy.safety import COMMANDING, TERMINAL, Supervisor, SupervisorInputs, SupervisorOutput
+from mavrl_deploy.safety import Supervisor
 from mavrl_deploy.sensors.worker import AttitudeHistory, DepthWorker
+from mavrl_deploy.supervisor_io import COMMANDING, TERMINAL, SupervisorInputs, SupervisorOutput
 
 log = logging.getLogger(__name__)
 
