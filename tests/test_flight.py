@@ -34,6 +34,17 @@ SMALL_CAMERA = {"width_px": 212, "height_px": 120, "fx_px": 106.0, "fy_px": 106.
 NAN_LOG_D_HOR = 0.5      # x_t[0] = ln(d_hor + 1) above this -> NaN action (d_hor > 0.65 m)
 
 
+# The autopilots every mission test flies: the simulated PX4, and the simulated ArduCopter in both companion modes.
+AUTOPILOTS = (("px4", None), ("ardupilot", "GUIDED"), ("ardupilot", "GUIDED_NOGPS"))
+
+
+def with_autopilot(cfg: DroneConfig, autopilot: str, ardupilot_mode: str | None = None) -> DroneConfig:
+    """cfg flown against `autopilot` ("px4" or "ardupilot", the sim taken from [mavlink] autopilot)."""
+    from mavrl_deploy.commands.dryrun_cmd import with_autopilot as replace_autopilot
+
+    return replace_autopilot(cfg, autopilot, ardupilot_mode)
+
+
 def small_config(**safety) -> DroneConfig:
     """calibration/sim.toml with the small camera, a short hover, and any safety overrides."""
     base = load_sim_config()
@@ -189,14 +200,24 @@ def empty_world():
 
 
 @pytest.mark.integration
-def test_lockstep_mission_takeoff_goal_land_and_log(flight_models, empty_world, tmp_path):
+@pytest.mark.parametrize("autopilot", AUTOPILOTS, ids=lambda a: "-".join(x for x in a if x))
+def test_lockstep_mission_takeoff_goal_land_and_log(flight_models, empty_world, tmp_path, autopilot):
+    """The same mission on the simulated PX4 and ArduCopter (GUIDED, GUIDED_NOGPS). On ArduCopter: it lifts off (position
+    targets are ignored while landed, and it would disarm after DISARM_DELAY), holds the mission altitude in the
+    climb-rate field, never leans past ANGLE_MAX, logs the thrust field sent, and is never taken for the GCS."""
     from mavrl_deploy.dryrun import fly_lockstep, summarize
     from mavrl_deploy.records import Phase
 
-    cfg = small_config()
+    cfg = with_autopilot(small_config(), *autopilot)
     policy, mpc = load_parts(cfg, flight_models["goal"])
     goal = mission_goal(empty_world, cfg)
-    f = fly_lockstep(cfg, empty_world, goal, policy, mpc, tmp_path / "flight.mcap", max_sim_s=60.0)
+    avoid_up_m: list[float] = []
+
+    def altitude(loop, sim, t_s):
+        if loop.phase == Phase.AVOID:
+            avoid_up_m.append(float(sim.state.pos_enu_m[2]))
+
+    f = fly_lockstep(cfg, empty_world, goal, policy, mpc, tmp_path / "flight.mcap", hooks=(altitude,), max_sim_s=60.0)
     r = f.result
     assert r.phase == Phase.DONE, [str(e) for e in r.events]
     assert list(dict.fromkeys(r.phases_visited)) == ["preflight", "arm", "takeoff", "avoid", "goal_reached", "hover",
@@ -224,6 +245,14 @@ def test_lockstep_mission_takeoff_goal_land_and_log(flight_models, empty_world, 
     logged = [m.payload["code"] for m in msgs if m.topic == "/supervisor/event"]
     assert logged == [e.code for e in r.events]
     assert summary.complete
+    if autopilot[0] == "ardupilot":
+        ap = f.sim.autopilot
+        assert ap.disarm_reasons == ["LANDED"]                  # landed in LAND, never DISARMDELAY on the ground
+        assert ap.lean_over_limit == 0 and ap.attitude_targets > 0
+        assert ap.gcs_heartbeats == 0
+        up = np.array(avoid_up_m) - cfg.flight.mission_altitude_m
+        assert abs(float(np.mean(up))) < 0.3 and float(np.max(np.abs(up))) < 0.6, (np.mean(up), np.max(np.abs(up)))
+        assert all(m.payload["thrust_field"] is not None for m in rate_sp)
 
 
 @pytest.mark.integration

@@ -17,10 +17,11 @@ from __future__ import annotations
 import numpy as np
 
 from mavrl_deploy.config import DroneConfig
-from mavrl_deploy.flight.commander import ArmSequence, LandSequence, StarvedHold, TakeoffRamp
+from mavrl_deploy.flight.commander import ArmSequence, CommandedTakeoff, LandSequence, LevelClimb, StarvedHold, TakeoffRamp
 from mavrl_deploy.flight.pilot import Pilot
 from mavrl_deploy.flight.ports import FlightLog, Link
 from mavrl_deploy.flight.stats import LoopCounters
+from mavrl_deploy.frames import quat_from_yaw_enu
 from mavrl_deploy.records import Phase, PositionTarget, RateThrustCommand, StateEstimate, Telemetry
 from mavrl_deploy.supervisor_io import Action, Directive
 
@@ -37,9 +38,21 @@ class Actuator:
         self.land = LandSequence()
         self.starved_hold = StarvedHold(cfg.safety.brake_speed_m_s)
         self.command_error: str | None = None      # the autopilot's refusal, for the next supervisor step
+        self._last_yaw_enu_rad = 0.0                # the yaw of the last level attitude (a hold with no telemetry)
 
-    def _new_takeoff(self) -> TakeoffRamp:
-        return TakeoffRamp(self.cfg.flight.takeoff_speed_m_s, self.cfg.flight.goal_tolerance_m)
+    def _new_takeoff(self) -> TakeoffRamp | CommandedTakeoff:
+        flight = self.cfg.flight
+        dialect = self._dialect()
+        if dialect is not None and dialect.takeoff != "position":
+            return CommandedTakeoff(dialect.takeoff, flight.takeoff_speed_m_s, flight.goal_tolerance_m)
+        return TakeoffRamp(flight.takeoff_speed_m_s, flight.goal_tolerance_m)
+
+    def _dialect(self):
+        """The link's dialect, None before the autopilot's heartbeat chose it."""
+        try:
+            return self.link.dialect
+        except Exception:  # noqa: BLE001 - MavlinkError before the heartbeat: no dialect yet
+            return None
 
     def enter_phase(self, phase: Phase, now: float) -> None:
         """Each phase's sequence starts from its beginning."""
@@ -76,39 +89,67 @@ class Actuator:
         elif a == Action.POLICY:
             self.pilot.step_if_due(now, goal_enu_m)
             if d.position_control:
-                self.send_position(now, PositionTarget(est.pos_enu_m, np.zeros(3), est.yaw_enu_rad))
+                self.send_position(now, PositionTarget(est.pos_enu_m, np.zeros(3), est.yaw_enu_rad), tm)
             else:
                 self.pilot.fly(now, est, tm)
         elif a == Action.BRAKE_IN_PLACE:
             self.pilot.step_if_due(now, goal_enu_m)
-            self.send_position(now, PositionTarget(None, np.zeros(3), None))
+            self.send_position(now, PositionTarget(None, np.zeros(3), None), tm)
         elif a == Action.STARVED_HOLD:
             self.counters.starved_ticks += 1
-            self.send_position(now, self.starved_hold.step(est if est is not None else tm, d.floor_enu_m))
+            self.send_position(now, self.starved_hold.step(est if est is not None else tm, d.floor_enu_m), tm)
         elif a == Action.TAKEOFF:
-            self.send_position(now, self.takeoff.step(now, tm, d.target_pos_enu_m, d.target_yaw_enu_rad, goal_enu_m))
+            if isinstance(self.takeoff, CommandedTakeoff):
+                sp, error = self.takeoff.step(now, tm, self.link, d.target_pos_enu_m, d.target_yaw_enu_rad, goal_enu_m)
+                if error is not None:
+                    self.command_error = error
+                if isinstance(sp, LevelClimb):
+                    self.send_level_climb(now, sp)
+                elif sp is not None:
+                    self.send_position(now, sp, tm)
+            else:
+                self.send_position(now, self.takeoff.step(now, tm, d.target_pos_enu_m, d.target_yaw_enu_rad,
+                                                          goal_enu_m), tm)
         elif a == Action.BRAKE:
             if d.probe_policy:
                 self.pilot.step_if_due(now, goal_enu_m)
             z = float(d.target_pos_enu_m[2]) if d.target_pos_enu_m is not None else float(tm.pos_enu_m[2])
             vz = float(np.clip(1.0 * (_above(z, d.floor_enu_m) - float(tm.pos_enu_m[2])), -1.0, 1.0))
-            self.send_position(now, PositionTarget(None, np.array([0.0, 0.0, vz]), d.target_yaw_enu_rad))
+            self.send_position(now, PositionTarget(None, np.array([0.0, 0.0, vz]), d.target_yaw_enu_rad), tm)
         elif a == Action.HOLD:
             if d.probe_policy:
                 self.pilot.step_if_due(now, goal_enu_m)
             target = np.array(d.target_pos_enu_m, dtype=float)
             target[2] = _above(target[2], d.floor_enu_m)
-            self.send_position(now, PositionTarget(target, np.zeros(3), d.target_yaw_enu_rad))
+            self.send_position(now, PositionTarget(target, np.zeros(3), d.target_yaw_enu_rad), tm)
         elif a == Action.LAND:
             hold = self.land.step(now, tm, self.link)
             if hold is not None:
-                self.send_position(now, hold)
+                self.send_position(now, hold, tm)
         # Action.RELEASE / NONE: nothing is sent; the heartbeat goes on in link.poll().
 
-    def send_position(self, now: float, sp: PositionTarget) -> None:
+    def send_position(self, now: float, sp: PositionTarget, tm: Telemetry | None = None) -> None:
+        """A brake or hold on the autopilot's position controller; where the companion mode follows no position
+        target (ArduPilot GUIDED_NOGPS) a level attitude at its yaw (else the vehicle's) with zero climb rate."""
+        if not self.link.dialect.follows_position_targets:
+            yaw = sp.yaw_enu_rad if sp.yaw_enu_rad is not None else (
+                float(tm.yaw_enu_rad) if tm is not None else self._last_yaw_enu_rad)
+            self.send_level_climb(now, LevelClimb(float(yaw), 0.0))
+            return
         sent = self.link.send_position_target(pos_enu_m=sp.pos_enu_m, vel_enu_m_s=sp.vel_enu_m_s, yaw_enu_rad=sp.yaw_enu_rad)
         self.counters.position_setpoints += int(sent)
         self.log.log_position_setpoint(now, sp.pos_enu_m, sp.vel_enu_m_s, sp.yaw_enu_rad, sent=sent)
+
+    def send_level_climb(self, now: float, sp: LevelClimb) -> None:
+        """SET_ATTITUDE_TARGET: level at sp's yaw, the climb rate in the thrust field (hover thrust where the
+        autopilot reads thrust as thrust), logged with the thrust field sent."""
+        self._last_yaw_enu_rad = sp.yaw_enu_rad
+        q = quat_from_yaw_enu(sp.yaw_enu_rad)
+        hover = self.cfg.airframe.hover_thrust
+        sent = self.link.send_attitude_thrust(q, hover, climb_rate_m_s=sp.climb_rate_m_s)
+        self.counters.rate_setpoints += int(sent)
+        self.log.log_setpoint(RateThrustCommand(np.zeros(3), hover, now), sent=sent,
+                              thrust_field=self.link.dialect.thrust_field(hover, sp.climb_rate_m_s), q_enu_flu=q)
 
 
 def _above(z_enu_m: float, floor_enu_m: float | None) -> float:

@@ -6,7 +6,10 @@
   mode), then ARM, as non-blocking commands. A rejection is returned as the supervisor's `command_error` (->
   ABORTED on the ground); a TEMPORARILY_REJECTED arm is retried ARM_RETRIES times, ARM_RETRY_S apart.
 - TAKEOFF (`TakeoffRamp`): the autopilot's own position controller, the altitude target ramped at
-  flight.takeoff_speed_m_s, the vehicle turned to face the goal.
+  flight.takeoff_speed_m_s, the vehicle turned to face the goal. ArduPilot (`CommandedTakeoff`): GUIDED ignores
+  position targets while landed, so on the ground GUIDED takes off on MAV_CMD_NAV_TAKEOFF and we send no target
+  until the climb is done (one sent before lift-off cancels ArduCopter's take-off); GUIDED_NOGPS climbs on a level
+  attitude target with the climb rate in the thrust field (`LevelClimb`), slowing into the target altitude.
 - LAND (`LandSequence`): DO_SET_MODE(land mode), holding where the landing began until the autopilot reports the
   land mode, then silence (the autopilot lands and disarms; the supervisor sees DONE); a refused request is
   logged and resent every LAND_RETRY_S.
@@ -20,12 +23,13 @@ from __future__ import annotations
 import enum
 import logging
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from mavrl_deploy.flight.ports import Link, PendingCommand
 from mavrl_deploy.mavlink.wire import mavlink
-from mavrl_deploy.records import PositionTarget, StateEstimate, Telemetry
+from mavrl_deploy.records import LandedState, PositionTarget, StateEstimate, Telemetry
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +38,8 @@ ARM_STREAM_S = 1.5
 # A TEMPORARILY_REJECTED arm (PX4: setpoints not fresh yet) is retried this often, this far apart.
 ARM_RETRIES = 3
 ARM_RETRY_S = 0.5
+# GUIDED_NOGPS take-off: climb rate per metre below the target altitude (capped at flight.takeoff_speed_m_s).
+TAKEOFF_ALT_GAIN_PER_S = 1.0
 # A rejected land-mode request is resent after this long.
 LAND_RETRY_S = 1.0
 _TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -105,6 +111,66 @@ class ArmSequence:
         self.state = ArmState.FAILED
         self.error = why
         return why
+
+
+class LevelClimb(NamedTuple):
+    """A level attitude at a yaw with a climb rate (ArduPilot's climb-rate thrust field): GUIDED_NOGPS's
+    take-off, and its every brake and hold (climb rate 0: ArduCopter holds the altitude)."""
+
+    yaw_enu_rad: float
+    climb_rate_m_s: float
+
+
+class CommandedTakeoffState(enum.Enum):
+    REQUESTING = "requesting"      # GUIDED on the ground: NAV_TAKEOFF not sent yet
+    SENT = "sent"                  # NAV_TAKEOFF awaiting its ACK
+    CLIMBING = "climbing"          # ArduCopter climbs on its own; we send nothing
+    STREAMING = "streaming"        # airborne already (resumed after a brake) or GUIDED_NOGPS: we stream targets
+    FAILED = "failed"
+
+
+class CommandedTakeoff:
+    """ArduCopter's take-off (see the module docstring); `step()` returns (what to stream or None, the autopilot's
+    refusal or None)."""
+
+    def __init__(self, takeoff: str, speed_m_s: float, goal_tolerance_m: float) -> None:
+        self.takeoff = takeoff                      # the dialect's "nav_takeoff" or "climb_rate"
+        self.speed_m_s = speed_m_s
+        self.goal_tolerance_m = goal_tolerance_m
+        self.state = CommandedTakeoffState.REQUESTING
+        self.ramp = TakeoffRamp(speed_m_s, goal_tolerance_m)
+        self._yaw: float | None = None
+        self._cmd: PendingCommand | None = None
+
+    def step(self, now: float, telemetry: Telemetry, link: Link, target_enu_m: np.ndarray,
+             default_yaw_enu_rad: float | None, goal_enu_m: np.ndarray) -> tuple[PositionTarget | LevelClimb | None,
+                                                                                 str | None]:
+        target = np.asarray(target_enu_m, dtype=float)
+        if self._yaw is None:
+            yaw = goal_bearing(target, goal_enu_m, default_yaw_enu_rad, self.goal_tolerance_m)
+            self._yaw = float(telemetry.yaw_enu_rad) if yaw is None else float(yaw)
+        up_m = float(target[2]) - float(telemetry.pos_enu_m[2])
+        if self.takeoff == "climb_rate":
+            climb = float(np.clip(TAKEOFF_ALT_GAIN_PER_S * up_m, -self.speed_m_s, self.speed_m_s))
+            return LevelClimb(self._yaw, climb), None
+        if self.state is CommandedTakeoffState.REQUESTING:
+            if telemetry.landed_state != LandedState.ON_GROUND:
+                self.state = CommandedTakeoffState.STREAMING      # in the air: GUIDED follows position targets
+            else:
+                home_z = float(telemetry.home_enu_m[2]) if telemetry.home_valid else float(telemetry.pos_enu_m[2])
+                self._cmd = link.send_command(mavlink.MAV_CMD_NAV_TAKEOFF,
+                                              (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, float(target[2]) - home_z),
+                                              "MAV_CMD_NAV_TAKEOFF")
+                self.state = CommandedTakeoffState.SENT
+        if self.state is CommandedTakeoffState.SENT and self._cmd.done:
+            err = self._cmd.error()
+            if err is not None:
+                self.state = CommandedTakeoffState.FAILED
+                return None, str(err)
+            self.state = CommandedTakeoffState.CLIMBING
+        if self.state is CommandedTakeoffState.STREAMING:
+            return self.ramp.step(now, telemetry, target, default_yaw_enu_rad, goal_enu_m), None
+        return None, None
 
 
 class TakeoffState(enum.Enum):

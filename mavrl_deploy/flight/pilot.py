@@ -37,6 +37,9 @@ from mavrl_deploy.sensors.worker import DepthWorker
 log = logging.getLogger(__name__)
 # (the log writer's foxglove.Log level of a policy failure: WARNING)
 _LOG_WARNING = 3
+# ArduPilot's climb-rate field: metres per second per metre of altitude error, and the largest rate sent.
+ALT_HOLD_GAIN_PER_S = 1.0
+CLIMB_RATE_LIMIT_M_S = 1.0
 
 
 class Pilot:
@@ -59,6 +62,7 @@ class Pilot:
         self.action = PolicyAction(np.zeros(3), 0.0)
         self._attitude_lead_s = attitude_lead_s(cfg.mavlink.attitude_p_per_s, period_s)
         self._max_tilt_rad = math.radians(cfg.airframe.max_tilt_deg)
+        self._goal_up_m = math.nan          # the altitude the climb-rate field holds (the goal's)
 
     def restart(self, now: float) -> None:
         """A new episode: zero memory, no warm start, no action, the next step at once."""
@@ -68,6 +72,7 @@ class Pilot:
         self.schedule.restart(now)
 
     def step_if_due(self, now: float, goal_enu_m: np.ndarray) -> None:
+        self._goal_up_m = float(goal_enu_m[2])
         if self.schedule.due(now):
             self._step(now, goal_enu_m)
 
@@ -133,12 +138,13 @@ class Pilot:
         res = self.mpc.solve(state, speed_limited_action(self.action, est, self.cfg.flight.max_speed_m_s), now)
         cmd = RateThrustCommand(res.command.rates_frd_rad_s, res.command.thrust_norm, now)
         self.mpc_ok = bool(np.all(np.isfinite(cmd.rates_frd_rad_s)) and math.isfinite(cmd.thrust_norm))
-        # ArduPilot in climb-rate mode reads thrust as a climb rate: the one the action asks for.
-        climb = float(est.vel_enu_m_s[2] + self.action.accel_heading_m_s2[2] * self.cfg.flight.policy_period_s)
+        dialect = self.link.dialect
+        climb = self._climb_rate(est) if dialect.climb_rate_field else None
         q_sp = None
         if self.cfg.mavlink.setpoint == "attitude" and self.mpc_ok:
+            tilt_rad = min(self._max_tilt_rad, math.radians(dialect.lean_limit_deg(self.link.param("ANGLE_MAX"))))
             q_sp = attitude_target_enu_flu(est.q_enu_flu, frames.rates_frd_to_flu(cmd.rates_frd_rad_s),
-                                           self._attitude_lead_s, self._max_tilt_rad)
+                                           self._attitude_lead_s, tilt_rad)
             sent = self.link.send_attitude_thrust(q_sp, cmd.thrust_norm, climb_rate_m_s=climb)
         else:
             sent = self.link.send_rate_thrust(cmd, climb_rate_m_s=climb)
@@ -147,4 +153,11 @@ class Pilot:
         self.counters.mpc_fallbacks += int(res.used_fallback)
         self.mpc_streak.record(res.used_fallback, res.reason)
         self.log.log_mpc_result(now, res)
-        self.log.log_setpoint(cmd, sent=sent, q_enu_flu=q_sp)
+        self.log.log_setpoint(cmd, sent=sent, q_enu_flu=q_sp, thrust_field=dialect.thrust_field(cmd.thrust_norm, climb))
+
+    def _climb_rate(self, est: StateEstimate) -> float:
+        """ArduPilot's climb-rate thrust field: the policy's vertical intent over one policy period plus altitude
+        feedback towards the goal's altitude (an open-loop climb rate would carry any vertical speed on)."""
+        ff = float(self.action.accel_heading_m_s2[2]) * self.cfg.flight.policy_period_s
+        err_m = self._goal_up_m - float(est.pos_enu_m[2]) if math.isfinite(self._goal_up_m) else 0.0
+        return float(np.clip(ALT_HOLD_GAIN_PER_S * err_m + ff, -CLIMB_RATE_LIMIT_M_S, CLIMB_RATE_LIMIT_M_S))

@@ -51,10 +51,18 @@ class PendingCommand(Protocol):
 class Dialect(Protocol):
     """How one autopilot family names its modes (mavlink.dialects.Px4Dialect, ArduPilotDialect)."""
 
+    name: str                   # "px4", "ardupilot"
     companion_mode: str         # the mode that follows our setpoints: OFFBOARD, GUIDED
     land_mode: str
+    follows_position_targets: bool   # False: brakes and holds go out as a level attitude, zero climb rate
+    takeoff: str                # "position" (targets), "nav_takeoff" (MAV_CMD_NAV_TAKEOFF), "climb_rate"
+    climb_rate_field: bool      # SET_ATTITUDE_TARGET.thrust carries a climb rate (ArduPilot's default)
 
     def mode_params(self, mode_name: str) -> tuple[float, ...]: ...
+
+    def thrust_field(self, thrust_norm: float, climb_rate_m_s: float | None) -> float: ...
+
+    def lean_limit_deg(self, angle_max_cd: float | None) -> float: ...
 
 
 class LinkStats(Protocol):
@@ -85,6 +93,8 @@ class Link(Protocol):
     def request_telemetry_streams(self, kinematic_hz: float = ...) -> list[Any]: ...
 
     def send_command(self, command: int, params: tuple[float, ...] = (), label: str = "") -> PendingCommand: ...
+
+    def param(self, name: str) -> float | None: ...      # an autopilot parameter read on connect (None: not yet)
 
     def send_rate_thrust(self, cmd: RateThrustCommand, climb_rate_m_s: float | None = None) -> bool: ...
 

@@ -9,6 +9,9 @@ from mavrl_deploy.mavlink.errors import UnsupportedAutopilot
 from mavrl_deploy.mavlink.modes import ARDUCOPTER_MODE_BY_NAME, PX4_MODE_BY_NAME
 from mavrl_deploy.mavlink.wire import mavlink
 
+# ArduCopter's ANGLE_MAX default (centidegrees): the lean limit assumed before the parameter is read.
+ARDUCOPTER_DEFAULT_ANGLE_MAX_CD = 3000.0
+
 
 class Px4Dialect:
     """PX4: OFFBOARD, DO_SET_MODE(1, main, sub), thrust is normalised thrust 0..1 (docs/px4.md)."""
@@ -17,6 +20,13 @@ class Px4Dialect:
     companion_mode = "OFFBOARD"
     hold_mode = "AUTO.LOITER"
     land_mode = "AUTO.LAND"
+    follows_position_targets = True     # OFFBOARD follows SET_POSITION_TARGET_LOCAL_NED, on the ground too
+    takeoff = "position"                # the take-off climbs on position targets
+    climb_rate_field = False            # SET_ATTITUDE_TARGET.thrust is thrust
+
+    def lean_limit_deg(self, angle_max_cd: float | None) -> float:
+        """PX4 takes the airframe's own tilt limit: no bound beyond it."""
+        return math.inf
 
     def mode_params(self, mode_name: str) -> tuple[float, float, float]:
         if mode_name not in PX4_MODE_BY_NAME:
@@ -42,6 +52,17 @@ class ArduPilotDialect:
         self.thrust_is_thrust = cfg.ardupilot_thrust == "thrust"
         self.speed_up_m_s = cfg.ardupilot_speed_up_m_s
         self.speed_down_m_s = cfg.ardupilot_speed_down_m_s
+        # GUIDED_NOGPS only follows SET_ATTITUDE_TARGET; GUIDED ignores position targets while landed, so its
+        # take-off is MAV_CMD_NAV_TAKEOFF, and GUIDED_NOGPS's a positive climb rate (docs/ardupilot.md).
+        self.follows_position_targets = self.companion_mode == "GUIDED"
+        self.takeoff = "nav_takeoff" if self.companion_mode == "GUIDED" else "climb_rate"
+        self.climb_rate_field = not self.thrust_is_thrust
+
+    def lean_limit_deg(self, angle_max_cd: float | None) -> float:
+        """ANGLE_MAX (centidegrees) as read from the autopilot; ArduCopter's default 30 deg until it arrives."""
+        if angle_max_cd is None or not math.isfinite(angle_max_cd) or angle_max_cd <= 0.0:
+            angle_max_cd = ARDUCOPTER_DEFAULT_ANGLE_MAX_CD
+        return float(angle_max_cd) / 100.0
 
     def mode_params(self, mode_name: str) -> tuple[float, float, float]:
         if mode_name not in ARDUCOPTER_MODE_BY_NAME:

@@ -50,6 +50,8 @@ MAX_MESSAGES_PER_POLL = 2000
 # ground station sharing a router's endpoint would miss on its map and HUD.
 UNREAD_STREAMS = (mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ALTITUDE,
                   mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET)
+# ArduPilot parameters read on connect: the lean limit (centidegrees) and the ground station's system id.
+ARDUPILOT_PARAMS_READ = ("ANGLE_MAX", "SYSID_MYGCS")
 # Snapshots held for the caller while a blocking call polls (about 2 s of PX4's streams).
 MAX_CARRIED_SNAPSHOTS = 500
 # The autopilot's clock may run slower than ours by at most this much (s per s): PX4 SITL in the
@@ -299,6 +301,16 @@ class MavlinkLink:
         return self.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (float(message_id), interval_us),
                                  f"MAV_CMD_SET_MESSAGE_INTERVAL({message_id} at {rate_hz:g} Hz)")
 
+    def request_param(self, name: str) -> bool:
+        """PARAM_REQUEST_READ by name (non-blocking); the value lands in param(name) when the autopilot answers."""
+        self._parser.params_wanted.add(name)
+        return self._send(lambda: self._conn.mav.param_request_read_send(
+            self.cfg.target_system, self.cfg.target_component, name.encode(), -1))
+
+    def param(self, name: str) -> float | None:
+        """The autopilot's value of a parameter asked for with request_param(), None until it arrived."""
+        return self._parser.params.get(name)
+
     def request_message(self, message_id: int) -> PendingCommand:
         """MAV_CMD_REQUEST_MESSAGE (non-blocking), e.g. HOME_POSITION (242) once at start."""
         return self.send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, (float(message_id),),
@@ -312,6 +324,11 @@ class MavlinkLink:
                    self.request_message_interval(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0),
                    self.request_message_interval(mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2.0),
                    self.request_message(mavlink.MAVLINK_MSG_ID_HOME_POSITION)]
+        if self._parser.autopilot == "ardupilot":
+            # The lean limit bounds our attitude targets; SYSID_MYGCS tells whether our heartbeat would count as
+            # the ground station's. (The streams above are what ArduCopter sends a link only when asked.)
+            for name in ARDUPILOT_PARAMS_READ:
+                self.request_param(name)
         if self.cfg.silence_streams:
             self._silence_wanted = True
             pending += [self._silence(msg_id) for msg_id in UNREAD_STREAMS]

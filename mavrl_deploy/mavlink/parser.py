@@ -46,6 +46,8 @@ class TelemetryParser:
         self.commands_for_us: deque = deque(maxlen=16)  # COMMAND_LONG / COMMAND_INT addressed to our component
         self.mission_current: tuple[int, int] | None = None   # MISSION_CURRENT (seq, total)
         self.home_global: HomeGlobal | None = None      # HOME_POSITION on the globe
+        self.params: dict[str, float] = {}              # PARAM_VALUEs heard (finite values of names we asked for)
+        self.params_wanted: set[str] = set()
         self._boot = BootClockMap()
         self._last_text_id = -1
         self._have_quaternion = False
@@ -227,6 +229,14 @@ class TelemetryParser:
                                           (float(home[0]), float(home[1]), float(home[2])))
         return changed
 
+    def _on_param_value(self, msg, recv_t_s: float) -> bool:
+        """A parameter we asked for (PARAM_REQUEST_READ), kept by name when its value is finite; others ignored."""
+        name = str(msg.param_id).rstrip("\x00")
+        value = float(msg.param_value)
+        if name in self.params_wanted and math.isfinite(value):
+            self.params[name] = value
+        return False
+
     def _for_us(self, msg, broadcast_ok: bool = True) -> bool:
         if self._our_ids is None:
             return broadcast_ok
@@ -288,6 +298,7 @@ _HANDLERS: dict[str, Callable] = {
     "SYS_STATUS": TelemetryParser._on_sys_status,
     "EXTENDED_SYS_STATE": TelemetryParser._on_extended_sys_state,
     "HOME_POSITION": TelemetryParser._on_home_position,
+    "PARAM_VALUE": TelemetryParser._on_param_value,
     "COMMAND_ACK": TelemetryParser._on_command_ack,
     "STATUSTEXT": TelemetryParser._on_statustext,
     "MISSION_COUNT": TelemetryParser._on_mission,

@@ -32,6 +32,8 @@ LAND_DETECT_VZ_M_S = 1.0
 # NAV_TAKEOFF spools the motors up before land_complete clears; how long ArduCopter's spool-up takes is not
 # established, so the sim takes the slow side (a target sent meanwhile cancels the take-off, as inferred).
 TAKEOFF_SPOOL_S = 2.0
+# A target at the lean limit exactly reads a hair past it after the wire's float32 quaternion: not counted.
+LEAN_COUNT_TOLERANCE_DEG = 0.01
 # Take-off is complete within this of the target altitude.
 TAKEOFF_DONE_M = 0.1
 # REQUEST_DATA_STREAM groups (MAV_DATA_STREAM) -> the messages of each (GCS_Mavlink.cpp STREAM_* tables).
@@ -281,7 +283,8 @@ class SimArduCopter(SimAutopilot):
         if sp is None:
             return
         self.attitude_targets += 1
-        if sp.q_enu_flu is not None and guided.tilt_deg(sp.q_enu_flu) > self.params["ANGLE_MAX"] / 100.0:
+        limit_deg = self.params["ANGLE_MAX"] / 100.0 + LEAN_COUNT_TOLERANCE_DEG
+        if sp.q_enu_flu is not None and guided.tilt_deg(sp.q_enu_flu) > limit_deg:
             self.lean_over_limit += 1
         if self._submode != "angle":
             self._vz_int = 0.0
