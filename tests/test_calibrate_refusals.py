@@ -16,8 +16,7 @@ from mavrl_deploy.clock import ManualClock
 from mavrl_deploy.config import LoggingConfig
 from mavrl_deploy.flightlog.writer import FlightLogWriter
 from mavrl_deploy.mavlink.modes import decode_mode
-from mavrl_deploy.mavlink.telemetry import LandedState, Telemetry
-from mavrl_deploy.records import RateThrustCommand
+from mavrl_deploy.records import LandedState, RateThrustCommand, Telemetry
 
 G = 9.80665
 
