@@ -34,7 +34,9 @@ import numpy as np
 
 from mavrl_deploy.clock import MonotonicClock
 from mavrl_deploy.config import PACKAGE_ROOT, DroneConfig
-from mavrl_deploy.flight import FlightLoop, FlightResult, build_stack
+from mavrl_deploy.flight.loop import FlightLoop
+from mavrl_deploy.flight.stack import build_stack
+from mavrl_deploy.flight.stats import FlightResult
 from mavrl_deploy.model_location import model_metadata
 from mavrl_deploy.records import EventCode
 from sim_bridge.autopilots import sim_kind_for

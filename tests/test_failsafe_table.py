@@ -84,7 +84,7 @@ def test_the_flight_package_imports_neither_the_simulator_nor_torch():
     import subprocess
     import sys
 
-    code = ("import sys, mavrl_deploy.flight; "
+    code = ("import sys, mavrl_deploy.flight.stack; "
             "print(sorted({m.split('.')[0] for m in sys.modules} & {'torch', 'sim_bridge'}))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert out.stdout.strip() == "[]", out.stdout

@@ -75,7 +75,7 @@ def test_offboard_refused_aborts_on_the_ground_with_the_reason(flight_models, em
 
 
 def test_arming_refused_is_retried_then_aborts_on_the_ground(flight_models, empty_world, tmp_path):
-    from mavrl_deploy.flight import ARM_RETRIES
+    from mavrl_deploy.flight.commander import ARM_RETRIES
 
     def setup(sim):
         sim.autopilot._arm_checks_ok = lambda: False      # a failing health check: PX4 answers TEMPORARILY_REJECTED
@@ -92,7 +92,7 @@ def test_arming_refused_is_retried_then_aborts_on_the_ground(flight_models, empt
 
 
 def test_mpc_solver_failing_every_tick_flies_the_fallback_then_brakes_and_lands(flight_models, empty_world, tmp_path):
-    from mavrl_deploy.flight import MPC_FAIL_TICKS
+    from mavrl_deploy.safety import MPC_FAIL_TICKS
 
     cfg = small_config(brake_timeout_s=2.0)
     policy, mpc = load_parts(cfg, flight_models["goal"])

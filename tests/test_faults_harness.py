@@ -214,7 +214,7 @@ def fly_faulted(cfg, world, model_dir, tmp_path, inject=None, *, ahead_m: float 
     step from inject_after_s into the avoid phase (or from the start with inject_on_ground). Returns the parts;
     the sim keeps running settle_s after the loop ends, nobody commanding, and is then closed."""
     from mavrl_deploy.dryrun import LockstepClock, free_udp_port
-    from mavrl_deploy.flight import build_stack
+    from mavrl_deploy.flight.stack import build_stack
     from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.sensors.sim import LockstepDepthSource

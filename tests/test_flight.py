@@ -290,7 +290,7 @@ def test_arming_streams_setpoints_first_and_abort_lands(flight_models, empty_wor
 
 def test_speed_limit_pushes_back(flight_models):
     """Above flight.max_speed_m_s the forward acceleration along the velocity becomes a brake."""
-    from mavrl_deploy.flight import SPEED_LIMIT_DECEL_M_S2, speed_limited_action
+    from mavrl_deploy.flight.guards import SPEED_LIMIT_DECEL_M_S2, speed_limited_action
     from mavrl_deploy.records import PolicyAction
 
     cfg = small_config()
@@ -304,7 +304,7 @@ def test_speed_limit_pushes_back(flight_models):
 
 
 def test_goal_must_be_finite(flight_models):
-    from mavrl_deploy.flight import build_stack
+    from mavrl_deploy.flight.stack import build_stack
 
     with pytest.raises(ValueError, match="goal_enu_m"):
         build_stack(small_config(), link=None, depth_source=None, policy=type("P", (), {"depth_spec": None})(), mpc=None,
@@ -313,8 +313,8 @@ def test_goal_must_be_finite(flight_models):
 
 def test_takeoff_turns_towards_the_goal():
     """Training starts within +-45 deg of the goal's bearing (sim_bridge/env.py), so the take-off yaws to face it."""
-    from mavrl_deploy.flight import LoopCounters
     from mavrl_deploy.flight.actuate import Actuator
+    from mavrl_deploy.flight.stats import LoopCounters
     from mavrl_deploy.records import Phase
     from mavrl_deploy.supervisor_io import Action, Directive
 

@@ -17,7 +17,7 @@ from test_flight import build_models, small_config
 
 from mavrl_deploy.config import FlightConfig
 from mavrl_deploy.dryrun import LockstepClock
-from mavrl_deploy.flight import StarvationMonitor
+from mavrl_deploy.flight.guards import StarvationMonitor
 from mavrl_deploy.flightlog.format import MPC_SETPOINT_KINDS
 from mavrl_deploy.flightlog.reader import FlightLogReader
 from mavrl_deploy.records import Phase

@@ -98,7 +98,7 @@ def sim_server(tmp_path):
 def test_loop_feeds_watchdog_and_stops_when_stalled(flight_models, sim_server, tmp_path):
     from mavrl_deploy.clock import MonotonicClock
     from mavrl_deploy.dryrun import load_policy_and_mpc
-    from mavrl_deploy.flight import build_stack
+    from mavrl_deploy.flight.stack import build_stack
     from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.records import Phase
     from mavrl_deploy.sensors.sim import SimCameraSource, telemetry_boot_offset

@@ -61,7 +61,7 @@ def _run(args: argparse.Namespace) -> int:
 
     from mavrl_deploy.clock import MonotonicClock
     from mavrl_deploy.config import load_drone_config
-    from mavrl_deploy.flight import build_stack
+    from mavrl_deploy.flight.stack import build_stack
     from mavrl_deploy.flightlog.format import FlightLogError
     from mavrl_deploy.flightlog.writer import FlightLogWriter, default_log_path
     from mavrl_deploy.manifest import ManifestError

@@ -9,15 +9,3 @@
 - realtime.py: GIL interval, thread priority, garbage collection, the wait between ticks; service.py: systemd;
 - stats.py: `LoopCounters`, the frozen `LoopStats`, `FlightResult`.
 """
-
-from mavrl_deploy.flight.commander import ARM_RETRIES, ARM_RETRY_S, ARM_STREAM_S, LAND_RETRY_S
-from mavrl_deploy.flight.guards import SPEED_LIMIT_DECEL_M_S2, StarvationMonitor, speed_limited_action
-from mavrl_deploy.flight.loop import FlightLoop
-from mavrl_deploy.flight.stack import build_stack
-from mavrl_deploy.flight.stats import FlightResult, LoopCounters, LoopStats
-from mavrl_deploy.safety import FLOOR_MARGIN_M, MPC_FAIL_TICKS, TELEMETRY_LATE_S
-from mavrl_deploy.supervisor_io import COMMANDING
-
-__all__ = ["ARM_RETRIES", "ARM_RETRY_S", "ARM_STREAM_S", "COMMANDING", "FLOOR_MARGIN_M", "FlightLoop", "FlightResult",
-           "LAND_RETRY_S", "LoopCounters", "LoopStats", "MPC_FAIL_TICKS", "SPEED_LIMIT_DECEL_M_S2", "StarvationMonitor",
-           "TELEMETRY_LATE_S", "build_stack", "speed_limited_action"]
