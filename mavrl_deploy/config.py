@@ -128,7 +128,9 @@ class MavlinkConfig:
     url: str = spec("udpin:127.0.0.1:14540", doc="pymavlink connection string (udpin:, udpout:, serial dev)")
     baud: int = spec(921600, 9600, 3000000, "serial baud rate")
     autopilot: str = spec("auto", doc="dialect; auto = from the heartbeat", choices=("auto", "px4", "ardupilot"))
-    source_system: int = spec(1, 1, 255, "our MAVLink system id (same vehicle as the autopilot)")
+    source_system: int = spec(1, 1, 255, "our MAVLink system id (same vehicle as the autopilot; not ArduPilot's "
+                              "SYSID_MYGCS, 255 by default, or ArduCopter takes our heartbeat for the ground "
+                              "station's: docs/ardupilot.md)")
     source_component: int = spec(191, 1, 255, "our component id (191 = MAV_COMP_ID_ONBOARD_COMPUTER)")
     target_system: int = spec(1, 1, 255, "autopilot system id")
     target_component: int = spec(1, 0, 255, "autopilot component id")

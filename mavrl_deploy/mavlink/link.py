@@ -21,6 +21,7 @@ from the autopilot field of the first autopilot heartbeat unless `MavlinkConfig.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,6 +43,8 @@ from mavrl_deploy.mavlink.signing import install_strict_check, load_signing_key
 from mavrl_deploy.mavlink.telemetry import LinkStats, Telemetry
 from mavrl_deploy.mavlink.wire import mav_cmd_name, mavlink, mavutil
 from mavrl_deploy.records import RateThrustCommand
+
+log = logging.getLogger(__name__)
 
 # A flood of messages (or random bytes) must not hold the flight loop inside poll().
 MAX_MESSAGES_PER_POLL = 2000
@@ -107,6 +110,7 @@ class MavlinkLink:
         self._dialect: Px4Dialect | ArduPilotDialect | None = None
         self.signing = False
         self._text_id = 0                       # STATUSTEXT id of the last chunked text (0: a text in one message)
+        self._gcs_warned = False                # the SYSID_MYGCS warning was logged
         if cfg.signing_key_file:
             self.setup_signing(cfg.signing_key_file)
 
@@ -210,6 +214,11 @@ class MavlinkLink:
                 out.append(self._parser.snapshot())
         self._resolve_commands(self._clock.now())
         self._silence_attitude()
+        if not self._gcs_warned and self.taken_for_gcs:
+            self._gcs_warned = True
+            log.warning("%s: our system id %d is the autopilot's SYSID_MYGCS: ArduPilot takes our heartbeat for the "
+                        "ground station's ([mavlink] source_system; docs/ardupilot.md)", self.cfg.url,
+                        self.cfg.source_system)
         return out
 
     def wait_heartbeat(self, timeout_s: float | None = None) -> AutopilotInfo:
@@ -310,6 +319,12 @@ class MavlinkLink:
     def param(self, name: str) -> float | None:
         """The autopilot's value of a parameter asked for with request_param(), None until it arrived."""
         return self._parser.params.get(name)
+
+    @property
+    def taken_for_gcs(self) -> bool:
+        """ArduPilot counts our heartbeat as its ground station's (our system id is its SYSID_MYGCS): the GCS failsafe
+        would then watch us, and a real ground station's loss would go unseen. False until SYSID_MYGCS is read."""
+        return self.param("SYSID_MYGCS") == float(self.cfg.source_system)
 
     def request_message(self, message_id: int) -> PendingCommand:
         """MAV_CMD_REQUEST_MESSAGE (non-blocking), e.g. HOME_POSITION (242) once at start."""
