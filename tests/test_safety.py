@@ -591,3 +591,80 @@ def test_mission_altitude_detail_says_what_is_true(altitude_m, word):
 def test_goal_fence_detail_says_what_is_true(goal, word):
     c = _check(World(), goal)["goal_in_fence"]
     assert c.ok == (word == "inside") and c.detail.endswith(f"{word} the fence"), c.detail
+
+
+# --- the loop's own health: the supervisor decides on it too ----------------------------------------------
+
+
+def _step_with(h: Harness, n: int = 1, **loop_inputs):
+    """Steps with the flight loop's measurements added to the World's inputs."""
+    for _ in range(n):
+        h.w.t += DT
+        h.out = h.sup.step(replace(h.w.inputs(), **loop_inputs))
+    return h.out
+
+
+def test_late_telemetry_or_no_estimate_brakes_in_place_for_that_tick_only():
+    from mavrl_deploy.safety import TELEMETRY_LATE_S
+
+    h = Harness()
+    h.to_avoid()
+    h.w.telemetry_age = TELEMETRY_LATE_S + 0.01
+    out = h.step()
+    assert out.phase == Phase.AVOID and out.directive.action == Action.BRAKE_IN_PLACE
+    assert out.directive.reason == "telemetry_late" and not out.events
+    h.w.telemetry_age = 0.0
+    assert h.step().directive.action == Action.POLICY
+    assert _step_with(h, estimate_ok=False).directive.action == Action.BRAKE_IN_PLACE
+
+
+def test_a_starved_loop_holds_then_lands_after_starve_land_s_as_an_abort():
+    flight = replace(FLIGHT, starve_land_s=1.0)
+    h = Harness(flight=flight)
+    h.to_avoid()
+    since = h.w.t
+    out = _step_with(h, starved_since_s=since)
+    assert out.phase == Phase.AVOID and out.directive.action == Action.STARVED_HOLD
+    assert out.directive.reason == "loop_starved" and out.directive.floor_enu_m is not None
+    for _ in range(int(0.9 / DT)):
+        assert _step_with(h, starved_since_s=since).phase == Phase.AVOID
+    out = _step_with(h, n=int(0.2 / DT), starved_since_s=since)
+    land = next(e for e in h.sup.events if e.to_phase == Phase.LAND)
+    assert out.phase == Phase.LAND and land.code == "abort_requested" and "loop starved for" in land.reason
+    assert land.t_s - since == pytest.approx(flight.starve_land_s, abs=2 * DT)
+
+
+def test_an_operators_abort_reason_stays_first_over_starvation():
+    h = Harness(flight=replace(FLIGHT, starve_land_s=0.1))
+    h.to_avoid()
+    h.sup.request_abort("SIGTERM")
+    _step_with(h, starved_since_s=h.w.t - 1.0)
+    land = next(e for e in h.sup.events if e.to_phase == Phase.LAND)
+    assert "SIGTERM" in land.reason
+
+
+def test_the_mpc_failure_streak_latches_mpc_failing_and_position_control():
+    from mavrl_deploy.safety import MPC_FAIL_TICKS
+
+    h = Harness()
+    h.to_avoid()
+    out = _step_with(h, mpc_fail_streak=MPC_FAIL_TICKS - 1, mpc_fail_reason="qp_failed")
+    assert out.phase == Phase.AVOID and not out.directive.position_control
+    out = _step_with(h, mpc_fail_streak=MPC_FAIL_TICKS, mpc_fail_reason="qp_failed")
+    assert out.phase == Phase.BRAKE and out.events[0].code == "mpc_failing"
+    assert f"failed {MPC_FAIL_TICKS} ticks in a row (last: qp_failed)" in out.events[0].reason
+    out = _step_with(h, n=5, mpc_fail_streak=0)         # latched: a streak that ends does not clear it
+    assert out.phase == Phase.BRAKE and out.directive.position_control
+
+
+def test_brake_and_hold_directives_carry_the_floor_and_the_policy_probe():
+    from mavrl_deploy.safety import FLOOR_MARGIN_M
+
+    h = Harness()
+    h.to_avoid()
+    h.w.depth_age = SAFETY.depth_stale_s + 0.1
+    out = h.step()
+    assert out.phase == Phase.BRAKE and out.directive.action == Action.BRAKE
+    origin = h.sup.origin_enu_m
+    assert out.directive.floor_enu_m == pytest.approx(origin[2] + SAFETY.geofence_min_alt_m + FLOOR_MARGIN_M)
+    assert out.directive.probe_policy, "braking from a depth fault in avoid: the policy is stepped on"
