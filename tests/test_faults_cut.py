@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from test_autopilot import Link, make_ap, offboard_takeoff, run
 from test_faults_harness import assert_safe_end, build_models, fly_faulted, report, small_config
+from test_flight import AUTOPILOTS, with_autopilot
 
 from mavrl_deploy import frames
 from mavrl_deploy.attitude_target import attitude_lead_s, attitude_target_enu_flu
@@ -79,8 +80,12 @@ def test_long_cut_while_hovering_hands_over_to_the_autopilot_failsafe_and_stays_
     report("link_cut_3s_hover", f.watch.to_hover_s())
 
 
-def test_long_cut_mid_avoid_ends_hovering_on_the_autopilot_failsafe(flight_models, empty_world, tmp_path):
-    cfg = small_config()
+@pytest.mark.parametrize("autopilot", AUTOPILOTS, ids=lambda a: "-".join(x for x in a if x))
+def test_long_cut_mid_avoid_ends_hovering_on_the_autopilot_failsafe(flight_models, empty_world, tmp_path, autopilot):
+    """PX4: COM_OF_LOSS_T, then its failsafe holds position. ArduCopter has no setpoint-loss failsafe: it flies our last
+    attitude target for GUID_TIMEOUT, then levels and holds the altitude, still in GUIDED / GUIDED_NOGPS, drifting
+    horizontally with the speed it had (nothing holds the position in the angle submode)."""
+    cfg = with_autopilot(small_config(), *autopilot)
     assert cfg.mavlink.setpoint == "attitude"
     window = {}
 
@@ -93,6 +98,12 @@ def test_long_cut_mid_avoid_ends_hovering_on_the_autopilot_failsafe(flight_model
     codes = f.codes()
     assert f.result.phase == Phase.RELEASED and codes[-1] == "telemetry_stale", codes
     ap = f.sim.autopilot
+    if autopilot[0] == "ardupilot":
+        st = f.sim.state
+        assert f.sim.crash is None and ap.armed and ap.mode_name == autopilot[1] and not ap.failsafe
+        assert abs(float(st.pos_enu_m[2]) - cfg.flight.mission_altitude_m) < 0.5 and abs(float(st.vel_enu_m_s[2])) < 0.2
+        assert _tilt_deg(st.q_enu_flu) < 2.0
+        return
     assert ap.failsafe and any("Failsafe activated" in text for _, _, text in ap.statustexts)
     assert_safe_end(f, "hovering")
     report("link_cut_3s_avoid", f.watch.to_hover_s())

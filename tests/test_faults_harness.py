@@ -218,13 +218,14 @@ def fly_faulted(cfg, world, model_dir, tmp_path, inject=None, *, ahead_m: float 
     from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
     from mavrl_deploy.sensors.sim import LockstepDepthSource
+    from sim_bridge.autopilots import sim_kind_for
     from sim_bridge.lockstep import LockstepSim
 
     policy, mpc = policy_mpc if policy_mpc is not None else load_parts(cfg, model_dir)
     daemon_port = free_udp_port()
     r = UdpRelay(daemon_port, seed=relay_seed) if relay else None
     send_to = r.address if r is not None else ("127.0.0.1", daemon_port)
-    sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=send_to)
+    sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=send_to, autopilot=sim_kind_for(cfg.mavlink.autopilot))
     if r is not None:
         r.autopilot_addr = sim.autopilot.listen_addr
     if sim_setup is not None:
