@@ -7,7 +7,6 @@ import math
 import numpy as np
 
 from mavrl_deploy.config import FlightConfig, SafetyConfig
-from mavrl_deploy.records import EventCode
 from mavrl_deploy.supervisor_io import PreflightCheck, SupervisorInputs, name_of
 
 # MAV_STATE values that mean the autopilot itself is in trouble (MAVLink common.xml).
@@ -40,7 +39,7 @@ def preflight_checks(inp: SupervisorInputs, safety: SafetyConfig, flight: Flight
     add("autopilot_health", tm.system_status not in _MAV_STATE_CRITICAL_OR_WORSE,
         f"system_status {tm.system_status}")
     add("on_ground", int(tm.landed_state) in (_ON_GROUND, _UNDEFINED), f"landed_state {name_of(tm.landed_state)}")
-    add(EventCode.DISARMED, not tm.armed, "disarmed" if not tm.armed else "already armed: someone else is flying it")
+    add("disarmed", not tm.armed, "disarmed" if not tm.armed else "already armed: someone else is flying it")
     v, pct = tm.battery_v, tm.battery_pct
     if math.isnan(v) and math.isnan(pct):
         add("battery", False, "battery unknown (no SYS_STATUS voltage or charge)")
