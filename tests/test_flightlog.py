@@ -442,9 +442,10 @@ def test_mavrl_log_info_and_export(good_log, tmp_path, capsys):
 
 
 def test_mpc_result_is_logged_from_the_real_record(tmp_path):
-    mpc = pytest.importorskip("mavrl_deploy.mpc")
-    result = mpc.MpcResult(RateThrustCommand(np.array([0.1, 0.2, -0.3]), 0.6, 1.0), solve_ms=2.5, used_fallback=True,
-                           reason="deadline")
+    from mavrl_deploy.mpc.records import MpcResult
+
+    result = MpcResult(RateThrustCommand(np.array([0.1, 0.2, -0.3]), 0.6, 1.0), solve_ms=2.5, used_fallback=True,
+                       reason="deadline")
     w = FlightLogWriter(tmp_path / "m.mcap", ManualClock(1.0), LoggingConfig(), threaded=False)
     assert w.log_mpc_result(1.0, result)
     w.close()
