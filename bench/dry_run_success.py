@@ -32,6 +32,7 @@ Tick times are wall-clock in both; `tick_cpu_ms_p99=` is the ticks' own CPU time
 machine's wall time approaches.
 
     python bench/dry_run_success.py [--maps 20] [--model models/default] [--out runs/bench-dry-run] [--lockstep]
+                                    [--autopilot px4|ardupilot] [--ardupilot-mode GUIDED|GUIDED_NOGPS]
 """
 
 from __future__ import annotations
@@ -120,11 +121,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lockstep", action="store_true", help="fly against the in-process lockstep sim (see above)")
     ap.add_argument("--setpoint", choices=("attitude", "rates"), default=None,
                     help="mavlink.setpoint (default: the sim config's); a non-default one gets its own results file")
+    ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
+                    help="the simulated autopilot flown against (default px4); ardupilot gets its own results file")
+    ap.add_argument("--ardupilot-mode", choices=("GUIDED", "GUIDED_NOGPS"), default=None,
+                    help="ArduPilot companion mode (default GUIDED)")
     args = ap.parse_args(argv)
     if args.maps < 1:
         print("dry_run_success: --maps must be >= 1", file=sys.stderr)
         return 2
 
+    from mavrl_deploy.commands.dryrun_cmd import with_autopilot
     from mavrl_deploy.config import load_sim_config
     from mavrl_deploy.dryrun import DryRunError, dry_run, load_policy_and_mpc, lockstep_config, resolve_model
     from mavrl_deploy.model_location import model_dir_for
@@ -142,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     default_setpoint = cfg.mavlink.setpoint
     if args.setpoint is not None:
         cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, setpoint=args.setpoint))
+    if args.autopilot != "px4":
+        cfg = with_autopilot(cfg, args.autopilot, args.ardupilot_mode)
     policy, mpc = load_policy_and_mpc(cfg, model_dir)
     lo, hi = args.radius
     worlds = [generate_world(args.seed_base + i, poisson_radius_m=lo + (hi - lo) * (i + 0.5) / args.maps)
@@ -198,12 +206,16 @@ def main(argv: list[str] | None = None) -> int:
     results = RESULTS.with_name("dry_run_success_lockstep.json") if args.lockstep else RESULTS
     if cfg.mavlink.setpoint != default_setpoint:
         results = results.with_name(f"{results.stem}_{cfg.mavlink.setpoint}.json")
+    if args.autopilot != "px4":
+        mode = "" if cfg.mavlink.ardupilot_mode == "GUIDED" else f"_{cfg.mavlink.ardupilot_mode.lower()}"
+        results = results.with_name(f"{results.stem}_{args.autopilot}{mode}.json")
     if Path(model_dir).resolve() != (REPO_ROOT / "models" / "default").resolve():
         # another model (a fine-tuned one, a candidate) never overwrites the shipped model's figures
         results = results.with_name(f"{results.stem}_{Path(model_dir).parent.name}_{Path(model_dir).name}.json")
     results.write_text(json.dumps({"figures": figures, "model": str(model_dir), "maps": n, "radius_m": [lo, hi],
                                    "mode": "lockstep" if args.lockstep else "two processes, real time",
-                                   "setpoint": cfg.mavlink.setpoint,
+                                   "setpoint": cfg.mavlink.setpoint, "autopilot": args.autopilot,
+                                   "ardupilot_mode": cfg.mavlink.ardupilot_mode if args.autopilot == "ardupilot" else None,
                                    "loadavg_1min": os.getloadavg()[0],
                                    "seed_base": args.seed_base, "kin_episodes_per_map": args.kin_episodes,
                                    "wall_s": time.monotonic() - t_start, "runs": runs}, indent=2, default=str))

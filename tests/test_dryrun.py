@@ -141,12 +141,15 @@ def test_free_udp_port_is_bindable_and_below_the_ephemeral_range():
         s.bind(("127.0.0.1", ports.pop()))
 
 @pytest.mark.integration
-def test_lockstep_dry_run_flies_the_same_mission_in_one_process(flight_models, mission, tmp_path):
+@pytest.mark.parametrize("autopilot_args", [[], ["--autopilot", "ardupilot"],
+                                            ["--autopilot", "ardupilot", "--ardupilot-mode", "GUIDED_NOGPS"]],
+                         ids=["px4", "ardupilot-GUIDED", "ardupilot-GUIDED_NOGPS"])
+def test_lockstep_dry_run_flies_the_same_mission_in_one_process(flight_models, mission, tmp_path, autopilot_args):
     """`mavrl dry-run --lockstep`: the sim in the daemon's process, stepped while the loop waits; the same outputs
-    (summary, plot, a complete log with every topic) and no sim process."""
+    (summary, plot, a complete log with every topic) and no sim process; on PX4 and ArduPilot (both modes)."""
     out = tmp_path / "lockstep"
-    r = subprocess.run(dry_run_cmd(mission, flight_models["goal"], out, 3.0) + ["--lockstep"], capture_output=True,
-                       text=True, env=env(), timeout=240)
+    r = subprocess.run(dry_run_cmd(mission, flight_models["goal"], out, 3.0) + ["--lockstep"] + autopilot_args,
+                       capture_output=True, text=True, env=env(), timeout=240)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "outcome: arrived" in r.stdout
     summary = json.loads((out / "summary.json").read_text())
@@ -213,3 +216,18 @@ def test_sigterm_mid_flight_lands_and_closes_log(flight_models, mission, tmp_pat
     assert "Disarmed by landing" in (out / "sim.log").read_text()
     with FlightLogReader(out / "flight.mcap") as reader:
         assert reader.summary().complete
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+@pytest.mark.parametrize("mode", ["GUIDED", "GUIDED_NOGPS"])
+def test_ardupilot_dry_run_arrives_on_world_0(tmp_path, mode):
+    """`mavrl dry-run --lockstep --autopilot ardupilot [--ardupilot-mode GUIDED_NOGPS]` with the shipped model on the
+    default world 0 (152 obstacles): arrives, lands and disarms on the simulated ArduCopter."""
+    out = tmp_path / "world0"
+    r = subprocess.run([sys.executable, "-m", "mavrl_deploy.cli", "dry-run", "--lockstep", "--world", "0", "--out",
+                        str(out), "--autopilot", "ardupilot", "--ardupilot-mode", mode], capture_output=True, text=True,
+                       env=env(), timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["outcome"] == "arrived" and summary["final_phase"] == "done", summary
