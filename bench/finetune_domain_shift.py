@@ -83,7 +83,8 @@ def fly_one(job: tuple[str, int, float, str, str]) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from mavrl_deploy.dryrun import fly_lockstep, load_policy_and_mpc, summarize
+    from mavrl_deploy.dryrun import fly_lockstep, load_policy_and_mpc
+    from mavrl_deploy.dryrun_report import summarize
     from mavrl_deploy.flightlog.reader import FlightLogReader
 
     cfg = shifted_config(domain)

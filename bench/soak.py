@@ -92,7 +92,8 @@ def run_soak(minutes: float, *, cfg=None, model_dir: str | Path = "models/defaul
     cfg defaults to calibration/sim.toml; goal_fn(world, cfg) -> goal ENU (default: the world's goal).
     Logs go to logs_dir (kept) or a temporary folder (removed)."""
     from mavrl_deploy.config import load_sim_config
-    from mavrl_deploy.dryrun import dry_run, fly_lockstep, load_policy_and_mpc, summarize
+    from mavrl_deploy.dryrun import dry_run, fly_lockstep, load_policy_and_mpc
+    from mavrl_deploy.dryrun_report import summarize
     from mavrl_deploy.flightlog.reader import FlightLogReader
     from mavrl_deploy.records import Severity
 

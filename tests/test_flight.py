@@ -205,7 +205,8 @@ def test_lockstep_mission_takeoff_goal_land_and_log(flight_models, empty_world, 
     """The same mission on the simulated PX4 and ArduCopter (GUIDED, GUIDED_NOGPS). On ArduCopter: it lifts off (position
     targets are ignored while landed, and it would disarm after DISARM_DELAY), holds the mission altitude in the
     climb-rate field, never leans past ANGLE_MAX, logs the thrust field sent, and is never taken for the GCS."""
-    from mavrl_deploy.dryrun import fly_lockstep, summarize
+    from mavrl_deploy.dryrun import fly_lockstep
+    from mavrl_deploy.dryrun_report import summarize
     from mavrl_deploy.records import Phase
 
     cfg = with_autopilot(small_config(), *autopilot)
