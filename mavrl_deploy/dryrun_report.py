@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mavrl_deploy.flight import FlightResult
+from mavrl_deploy.flight.stats import FlightResult
 from mavrl_deploy.records import EventCode
 
 

@@ -1,23 +1,5 @@
-"""`MavlinkLink`: one MAVLink connection to one autopilot (pymavlink transport), owned by one thread.
-
-Contract for the flight loop:
-- `poll()` never blocks: it sends our heartbeat when due (1-2 Hz, MAV_TYPE_ONBOARD_CONTROLLER),
-  drains what the socket holds (at most `MAX_MESSAGES_PER_POLL`, so a flood cannot starve the loop),
-  resends unacknowledged commands and returns one `Telemetry` snapshot per message that changed it.
-  Call it every tick (>= 50 Hz). It raises nothing: malformed bytes, wrongly signed or unsigned
-  messages (when signing is on), messages from other system ids and read errors are counted in
-  `stats`. A `udpin` link locks to the autopilot's address (peer_lock.py: the sender of the first
-  valid heartbeat from the target system), sends only there, and drops and counts everyone else.
-- `send_attitude_thrust()` / `send_rate_thrust()` / `send_position_target()` stream setpoints; PX4 needs them at >= 2 Hz
-  (COM_OF_LOSS_T = 1 s, docs/px4.md), ArduPilot within GUID_TIMEOUT (3 s). They never raise and
-  never transmit a non-finite number.
-- `set_mode()` / `arm()` / `disarm()` block until COMMAND_ACK (calling `on_wait` meanwhile, so the
-  caller keeps streaming setpoints) and raise `CommandRejected` / `CommandTimeout` naming the
-  command and the result; `send_command()` is the non-blocking form (a `PendingCommand`).
-
-PX4 (OFFBOARD) and ArduPilot (GUIDED / GUIDED_NOGPS) sit behind one interface; the dialect comes
-from the autopilot field of the first autopilot heartbeat unless `MavlinkConfig.autopilot` forces it.
-"""
+"""`MavlinkLink`: one MAVLink connection to one autopilot (pymavlink transport), owned by one thread; its
+contract for the flight loop (poll, setpoints, blocking commands) is in the package docstring (__init__.py)."""
 
 from __future__ import annotations
 
