@@ -172,6 +172,10 @@ class FlightConfig:
     takeoff_speed_m_s: float = spec(1.0, 0.2, 5.0, "climb speed during take-off")
     max_speed_m_s: float = spec(6.0, 0.5, 20.0, "hard horizontal speed limit")
     mission_timeout_s: float = spec(100.0, 5.0, 3600.0, "abort the avoidance phase after this")
+    start: str = spec("pilot", doc="\"pilot\": never arm or switch modes; stream stand-by setpoints and fly only "
+                      "once the pilot switches to OFFBOARD / GUIDED in the air, then hand back (docs/hardware.md); "
+                      "\"auto\": arm, take off, fly, land (dry runs, the sim, benchmarks, tests)",
+                      choices=("pilot", "auto"))
     # Loop starvation (flight/guards.py StarvationMonitor): rate setpoints need a live loop, position setpoints do not.
     starve_window_s: float = spec(1.0, 0.1, 10.0, "sliding window in which deadline misses are counted")
     starve_late_periods: float = spec(1.0, 0.0, 100.0, "a tick ending this many setpoint periods past its deadline is "

@@ -197,13 +197,18 @@ class LockstepFlight:
 def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str | Path, *,
                  hooks: tuple[Callable[[FlightLoop, object, float], None], ...] = (), max_sim_s: float = 120.0,
                  settle_s: float = SETTLE_S, depth_source_factory=None, notifier=None, start_yaw_enu_rad: float = 0.0,
-                 log_kind: str = "lockstep", clock_factory: Callable[[object], LockstepClock] | None = None) -> LockstepFlight:
+                 log_kind: str = "lockstep", clock_factory: Callable[[object], LockstepClock] | None = None,
+                 pilot_start: bool = False, gcs_send_to: tuple[str, int] | None = None,
+                 before_flight: Callable[[object], None] | None = None) -> LockstepFlight:
     """Fly one mission in lockstep over real UDP; `hooks(loop, sim, t_s)` run after every sim step.
 
     After the loop ends, the sim keeps running `settle_s` more (nobody commanding), so the caller sees
     where the vehicle settles (hovering in the autopilot's failsafe mode, or landed). The sim is closed.
     start_yaw_enu_rad: the sim drone boots with this heading (0 = facing east); log_kind: the log's metadata kind;
     depth_source_factory(sim) / clock_factory(sim): another camera or clock over the sim (fault injection).
+    pilot_start: fly `[flight] start = "pilot"` (the hooks play the pilot) instead of the dry run's "auto";
+    gcs_send_to: the sim's ground-station link sends there; before_flight(sim): run once before the loop starts
+    (e.g. a mission upload while a thread paces the sim).
     """
     from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
@@ -212,15 +217,20 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
 
     port = free_udp_port()
     sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=("127.0.0.1", port), start_yaw_enu_rad=start_yaw_enu_rad,
-                      autopilot=sim_kind_for(cfg.mavlink.autopilot))
+                      autopilot=sim_kind_for(cfg.mavlink.autopilot),
+                      gcs_listen=("127.0.0.1", 0) if gcs_send_to is not None else None, gcs_send_to=gcs_send_to)
     try:
+        if before_flight is not None:
+            before_flight(sim)
         clock = LockstepClock(sim) if clock_factory is None else clock_factory(sim)
         link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{port}"), clock)
         depth = LockstepDepthSource(sim) if depth_source_factory is None else depth_source_factory(sim)
         writer = FlightLogWriter(log_path, clock, cfg.logging, metadata={"kind": log_kind, "config": cfg.name,
                                                                           **_model_metadata(policy)})
-        loop = build_stack(cfg, link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer, clock=clock,
-                           goal_enu_m=goal_enu_m, notifier=notifier)
+        flown = (dataclasses.replace(cfg, flight=dataclasses.replace(cfg.flight, start="pilot")) if pilot_start
+                 else auto_start_config(cfg))
+        loop = build_stack(flown, link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer,
+                           clock=clock, goal_enu_m=goal_enu_m, notifier=notifier)
         for hook in hooks:
             clock.hooks.append(lambda t, h=hook: h(loop, sim, t))
         result = loop.run(max_duration_s=max_sim_s)
@@ -250,6 +260,12 @@ def _sim_command(config_path: Path, world_path: Path, listen_port: int, send_por
     return [sys.executable, "-m", "mavrl_deploy.cli", "sim", "--world", str(world_path), "--config", str(config_path),
             "--listen", f"127.0.0.1:{listen_port}", "--send-to", f"127.0.0.1:{send_port}", "--camera", camera,
             "--autopilot", autopilot]
+
+
+def auto_start_config(cfg: DroneConfig) -> DroneConfig:
+    """A dry run is one command: it arms, takes off, flies and lands by itself (`[flight] start = "auto"`), whatever
+    the config file says for the real drone."""
+    return dataclasses.replace(cfg, flight=dataclasses.replace(cfg.flight, start="auto"))
 
 
 def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, model_dir: str | Path | None = None,
@@ -299,8 +315,8 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
                                  metadata={"kind": "dry-run", "config": cfg.name, "world_seed": str(world.seed),
                                            "goal_enu_m": json.dumps(goal.tolist()),
                                            **_model_metadata(policy)})
-        loop = build_stack(cfg, link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer, clock=clock,
-                           goal_enu_m=goal, notifier=notifier)
+        loop = build_stack(auto_start_config(cfg), link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer,
+                           clock=clock, goal_enu_m=goal, notifier=notifier)
         previous = signal.getsignal(signal.SIGTERM) if _main_thread() else None
         if previous is not None:
             signal.signal(signal.SIGTERM, lambda *_: loop.request_abort("SIGTERM"))

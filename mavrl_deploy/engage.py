@@ -84,6 +84,13 @@ class EngageMonitor:
         self._streamed_outside = False
         return self._to(EngageState.SILENT)
 
+    def silence(self, reason: str) -> EngageStep:
+        """The flight ended on our side (the supervisor released: telemetry lost, landed): send nothing until the
+        vehicle is seen outside the companion mode, as after a restart."""
+        if self.state is EngageState.ENGAGED:
+            return self._release(EngageState.SILENT, reason)
+        return self._to(EngageState.SILENT)
+
     def _release(self, to: EngageState, reason: str) -> EngageStep:
         self.releases += 1
         self._streamed_outside = False

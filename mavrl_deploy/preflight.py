@@ -16,7 +16,7 @@ _ON_GROUND, _UNDEFINED = 1, 0
 
 
 def preflight_checks(inp: SupervisorInputs, safety: SafetyConfig, flight: FlightConfig,
-                     goal_enu_m: np.ndarray) -> tuple[PreflightCheck, ...]:
+                     goal_enu_m: np.ndarray | None) -> tuple[PreflightCheck, ...]:
     """Every check that must pass before arming, in one place."""
     tm = inp.telemetry
     now = inp.now_s
@@ -56,6 +56,9 @@ def preflight_checks(inp: SupervisorInputs, safety: SafetyConfig, flight: Flight
     alt_ok = safety.geofence_min_alt_m <= flight.mission_altitude_m <= safety.geofence_max_alt_m
     add("mission_altitude", alt_ok, f"mission altitude {flight.mission_altitude_m} m {'within' if alt_ok else 'OUTSIDE'} "
         f"the fence [{safety.geofence_min_alt_m}, {safety.geofence_max_alt_m}] m")
+    if goal_enu_m is None:   # start = "pilot" without --goal: each waypoint is checked as it comes from the mission
+        add("goal_in_fence", True, "no goal yet: the ground station's mission gives them")
+        return tuple(checks)
     goal = np.asarray(goal_enu_m, dtype=float)
     if pos_ok and goal.shape == (3,) and np.all(np.isfinite(goal)):
         d = float(np.linalg.norm(goal[:2] - tm.pos_enu_m[:2]))

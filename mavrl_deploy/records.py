@@ -223,6 +223,7 @@ class StateEstimate:
 
 class Phase(str, enum.Enum):
     PREFLIGHT = "preflight"
+    STANDBY = "standby"      # start = "pilot": stand-by setpoints streamed, waiting for the pilot's engage
     ARM = "arm"
     TAKEOFF = "takeoff"
     AVOID = "avoid"
@@ -269,6 +270,10 @@ class EventCode(enum.StrEnum):
     LANDED = "landed", Severity.NOMINAL
     RECOVERED = "recovered", Severity.NOMINAL
     LOOP_RECOVERED = "loop_recovered", Severity.NOMINAL
+    ENGAGED = "engaged", Severity.NOMINAL                  # the pilot switched to the companion mode in the air
+    WAYPOINT_REACHED = "waypoint_reached", Severity.NOMINAL
+    NEW_GOAL = "new_goal", Severity.NOMINAL                # DO_REPOSITION or a new mission replaced the goals
+    HANDED_BACK = "handed_back", Severity.NOMINAL          # at the last goal: the autopilot's hold mode took over
     # on the ground, or asked for
     PREFLIGHT_FAILED = "preflight_failed", Severity.NOTICE
     PREFLIGHT_TIMEOUT = "preflight_timeout", Severity.NOTICE

@@ -26,6 +26,11 @@ ALLOWED_TRANSITIONS = frozenset({
     (Phase.HOVER, Phase.LAND), (Phase.HOVER, Phase.BRAKE), (Phase.HOVER, Phase.RELEASED),
     (Phase.BRAKE, Phase.AVOID), (Phase.BRAKE, Phase.TAKEOFF), (Phase.BRAKE, Phase.LAND), (Phase.BRAKE, Phase.RELEASED),
     (Phase.LAND, Phase.DONE), (Phase.LAND, Phase.RELEASED),
+    # start = "pilot": the pilot engages from STANDBY, and every end of a flight is STANDBY again, not final.
+    (Phase.PREFLIGHT, Phase.STANDBY), (Phase.STANDBY, Phase.AVOID), (Phase.STANDBY, Phase.HOVER),
+    (Phase.STANDBY, Phase.ABORTED), (Phase.AVOID, Phase.STANDBY), (Phase.GOAL_REACHED, Phase.STANDBY),
+    (Phase.HOVER, Phase.STANDBY), (Phase.HOVER, Phase.AVOID), (Phase.GOAL_REACHED, Phase.AVOID),
+    (Phase.BRAKE, Phase.STANDBY), (Phase.LAND, Phase.STANDBY),
 })
 
 
@@ -44,6 +49,8 @@ class Action(str, enum.Enum):
     #                                    (no position, no yaw); the policy keeps its schedule
     STARVED_HOLD = "starved_hold"      # avoid phase, the loop starved: brake on position control, then hold where
     #                                    stopped; neither the policy nor the MPC runs
+    STANDBY = "standby"    # start = "pilot", not engaged: hold-where-you-are setpoints, when the engage monitor allows
+    HAND_BACK = "hand_back"  # hold at target_pos_enu_m and switch the autopilot to its hold mode (the goal is done)
 
 
 @dataclass(frozen=True)
@@ -79,6 +86,7 @@ class SupervisorInputs:
     mpc_fail_reason: str = ""             # the last one's reason
     estimate_ok: bool = True              # the estimator has a state at now_s
     starved_since_s: float | None = None  # the loop has been starved of CPU since then (None: it is not)
+    engaged: bool = False                 # start = "pilot": the pilot engaged us on this tick (engage.py)
 
 
 @dataclass(frozen=True)

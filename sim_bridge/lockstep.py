@@ -21,12 +21,15 @@ class LockstepSim:
     def __init__(self, config: DroneConfig, world=None, *, listen: tuple[str, int] = ("127.0.0.1", 0),
                  send_to: tuple[str, int] | None = None, camera: bool = True, camera_address: str | None = None,
                  seed: int | None = None, start_enu_m=None, start_yaw_enu_rad: float = 0.0,
-                 autopilot: str = "px4") -> None:
-        """autopilot: which simulated autopilot ("px4" or "ardupilot", sim_bridge.autopilots)."""
+                 autopilot: str = "px4", gcs_listen: tuple[str, int] | None = None,
+                 gcs_send_to: tuple[str, int] | None = None) -> None:
+        """autopilot: which simulated autopilot ("px4" or "ardupilot", sim_bridge.autopilots); gcs_listen /
+        gcs_send_to: the PX4 sim's ground-station link (off unless given)."""
         self.clock = ManualClock(0.0)
+        gcs = {"gcs_listen": gcs_listen, "gcs_send_to": gcs_send_to} if gcs_listen is not None else {}
         self.autopilot = sim_autopilot_class(autopilot)(config, world, clock=self.clock, listen=listen, send_to=send_to,
                                                         start_enu_m=start_enu_m, start_yaw_enu_rad=start_yaw_enu_rad,
-                                                        seed=seed)
+                                                        seed=seed, **gcs)
         self.camera: SimDepthCamera | None = None
         self.camera_server: CameraServer | None = None
         try:

@@ -21,7 +21,7 @@ from mavrl_deploy.safety import Supervisor
 from mavrl_deploy.supervisor_io import ALLOWED_TRANSITIONS, TERMINAL, Action, SupervisorInputs
 
 SAFETY = SafetyConfig()
-FLIGHT = FlightConfig()
+FLIGHT = FlightConfig(start="auto")      # these tests fly the arm / take-off / land sequence
 GOAL = np.array([20.0, 0.0, 2.5])
 DT = 0.02
 LOITER = decode_mode("px4", (4 << 16) | (3 << 24))
@@ -575,7 +575,149 @@ def test_edge(start, fault, end):
 
 def test_edge_table_covers_every_allowed_transition():
     covered = {(a, b) for a, _, b in EDGES} | {(Phase.BRAKE, Phase.TAKEOFF)}   # test_mpc_failure_during_takeoff_...
+    covered |= {(a, b) for a, _, b in PILOT_EDGES}
     assert covered == set(ALLOWED_TRANSITIONS)
+
+
+# --- start = "pilot": stand-by, the pilot's engage, waypoints, hand-back -------------------------------------
+
+PILOT = replace(FLIGHT, start="pilot")
+WAYPOINTS = [np.array([5.0, 0.0, 2.5]), np.array([5.0, 5.0, 3.0]), np.array([0.0, 5.0, 2.5])]
+
+
+class PilotHarness(Harness):
+    def __init__(self, goal=GOAL) -> None:
+        super().__init__(flight=PILOT, goal=goal)
+        self.sup.request_start()            # build_stack's auto_start: the preflight leads to STANDBY, never to ARM
+        self.engage_now = False
+
+    def step(self, n: int = 1, dt: float = DT):
+        for _ in range(n):
+            self.w.t += dt
+            self.out = self.sup.step(replace(self.w.inputs(), engaged=self.engage_now))
+            self.engage_now = False
+        return self.out
+
+    def take_off_and_engage(self) -> None:
+        self.run_until(Phase.STANDBY, 1.0)
+        self.w.armed, self.w.mode, self.w.landed = True, POSCTL, LandedState.IN_AIR     # the pilot's take-off
+        self.w.pos = np.array([0.0, 0.0, 2.5])
+        assert self.step(5).phase == Phase.STANDBY and self.out.directive.action == Action.STANDBY
+        self.w.mode = OFFBOARD
+        self.engage_now = True
+        self.step()
+
+
+def test_pilot_start_never_arms_flies_the_waypoints_in_order_holds_and_hands_back():
+    h = PilotHarness()
+    h.sup.set_goals(WAYPOINTS, "mission")
+    h.run_until(Phase.STANDBY, 1.0)
+    assert all(h.step().directive.action == Action.STANDBY for _ in range(200))     # 4 s: never ARM
+    h.step(int((SAFETY.preflight_timeout_s + 1.0) / DT))
+    assert h.sup.phase == Phase.STANDBY
+    h.take_off_and_engage()
+    assert h.sup.phase == Phase.AVOID and h.codes()[-1] == "engaged" and h.out.directive.action == Action.POLICY
+    np.testing.assert_allclose(h.out.directive.goal_enu_m, WAYPOINTS[0])
+    for i in (1, 2):
+        h.w.pos = WAYPOINTS[i - 1].copy()
+        out = h.step()
+        assert out.phase == Phase.AVOID and out.events[-1].code == "waypoint_reached"
+        np.testing.assert_allclose(out.directive.goal_enu_m, WAYPOINTS[i])
+    h.w.pos, h.w.vel = WAYPOINTS[2].copy(), np.zeros(3)
+    h.run_until(Phase.HOVER, 1.0)
+    assert h.out.directive.action == Action.HOLD
+    h.step(int(SAFETY.hover_s / DT) + 2)
+    assert h.sup.phase == Phase.HOVER and h.out.directive.action == Action.HAND_BACK
+    h.w.mode = LOITER                                        # the autopilot took the hold mode we asked for
+    out = h.step()
+    assert out.phase == Phase.STANDBY and out.events[-1].code == "handed_back"
+    assert "arm" not in [e.to_phase.value for e in h.sup.events]
+    # The next engage flies the mission again from its first waypoint.
+    h.w.mode = POSCTL
+    h.step()
+    h.w.mode, h.engage_now = OFFBOARD, True
+    np.testing.assert_allclose(h.step().directive.goal_enu_m, WAYPOINTS[0])
+    h.w.mode = POSCTL                                        # and a switch now is the pilot's, not a hand-back
+    assert h.step().events[-1].code == "mode_changed"
+
+
+def test_pilot_switch_releases_to_standby_not_to_an_end_and_a_reposition_replaces_the_goal():
+    h = PilotHarness()
+    h.take_off_and_engage()
+    h.w.mode = POSCTL
+    out = h.step()
+    assert out.phase == Phase.STANDBY and out.events[-1].code == "mode_changed" and out.directive.action == Action.STANDBY
+    h.w.mode, h.engage_now = OFFBOARD, True
+    assert h.step().phase == Phase.AVOID
+    events = h.sup.set_goals([np.array([-3.0, 4.0, 3.0])], "go-to from system 255")
+    assert [e.code for e in events] == ["new_goal"] and h.sup.phase == Phase.AVOID
+    np.testing.assert_allclose(h.step().directive.goal_enu_m, [-3.0, 4.0, 3.0])
+    assert h.sup.goal_problem(np.array([500.0, 0.0, 2.0])) is not None and h.sup.goal_problem([1.0, 1.0, 2.0]) is None
+
+
+def test_pilot_engage_without_any_goal_hands_back_at_once():
+    h = PilotHarness(goal=None)
+    h.take_off_and_engage()
+    assert h.sup.phase == Phase.HOVER and h.out.directive.action == Action.HAND_BACK
+    assert "no goal" in h.sup.events[-1].reason
+
+
+def _pilot_reach(h: PilotHarness, phase: Phase) -> None:
+    if phase == Phase.PREFLIGHT:
+        return
+    if phase == Phase.STANDBY:
+        h.run_until(Phase.STANDBY, 1.0)
+        return
+    h.take_off_and_engage()
+    h.w.pos, h.w.vel = np.array([5.0, 0.0, 2.5]), np.array([3.0, 0.0, 0.0])
+    if phase == Phase.GOAL_REACHED:
+        h.w.pos = GOAL.copy()
+        h.run_until(Phase.GOAL_REACHED, 1.0)
+    elif phase == Phase.HOVER:
+        h.w.pos, h.w.vel = GOAL.copy(), np.zeros(3)
+        h.run_until(Phase.HOVER, 1.0)
+    elif phase == Phase.BRAKE:
+        h.w.depth_age = 1.0
+        h.run_until(Phase.BRAKE, 1.0)
+    elif phase == Phase.LAND:
+        h.w.battery_v = 10.0
+        h.run_until(Phase.LAND, 5.0)
+
+
+def _pilot_fault(kind: str):
+    def apply(h: PilotHarness) -> None:
+        if kind == "engage":
+            h.w.armed, h.w.mode, h.w.landed = True, POSCTL, LandedState.IN_AIR
+            h.step()
+            h.w.mode, h.engage_now = OFFBOARD, True
+        elif kind == "engage_no_goal":
+            h.sup._goals = ()
+            _pilot_fault("engage")(h)
+        elif kind == "new_goal":
+            h.sup.set_goals([np.array([2.0, 2.0, 2.5])], "go-to")
+        else:
+            _fault(kind)(h)
+    return apply
+
+
+PILOT_EDGES = [
+    (Phase.PREFLIGHT, "timeout", Phase.STANDBY), (Phase.STANDBY, "engage", Phase.AVOID),
+    (Phase.STANDBY, "engage_no_goal", Phase.HOVER), (Phase.STANDBY, "abort", Phase.ABORTED),
+    (Phase.AVOID, "mode", Phase.STANDBY), (Phase.GOAL_REACHED, "mode", Phase.STANDBY),
+    (Phase.HOVER, "mode", Phase.STANDBY), (Phase.BRAKE, "mode", Phase.STANDBY), (Phase.LAND, "disarm", Phase.STANDBY),
+    (Phase.HOVER, "new_goal", Phase.AVOID), (Phase.GOAL_REACHED, "new_goal", Phase.AVOID),
+]
+
+
+@pytest.mark.parametrize("start,fault,end", PILOT_EDGES, ids=[f"pilot-{a.value}-{f}-{b.value}" for a, f, b in PILOT_EDGES])
+def test_pilot_edge(start, fault, end):
+    h = PilotHarness()
+    _pilot_reach(h, start)
+    assert h.sup.phase == start
+    _pilot_fault(fault)(h)
+    h.run_until(end, max_s=10.0)
+    ev = h.sup.events[-1]
+    assert (ev.from_phase, ev.to_phase) == (start, end) and ev.reason
 
 
 @pytest.mark.parametrize("altitude_m, word", [(40.0, "OUTSIDE"), (0.1, "OUTSIDE"), (2.5, "within")])

@@ -294,3 +294,24 @@ def test_the_daemon_flies_under_the_units_syscall_filter_without_capabilities(tm
     assert "final phase done" in printed, printed[-3000:]
     assert list((cache / "mavrl" / "mpc").glob("mavrl_mpc_*.so")), "the MPC was compiled and loaded in the sandbox"
     assert stat.S_IMODE((out / "flight.mcap").stat().st_mode) & 0o007 == 0      # UMask=0027: not world-readable
+
+
+def test_install_refuses_an_auto_arming_config_unless_allowed_and_that_unit_never_restarts(tmp_path, capsys):
+    from mavrl_deploy.config import SIM_CONFIG_PATH, load_drone_config
+
+    assert load_drone_config(SIM_CONFIG_PATH).flight.start == "auto"
+    root = tmp_path / "root"
+    args = ["service", "install", "--root", str(root), "--goal", "0", "30", "2.5", "--config", str(SIM_CONFIG_PATH)]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert 'start = "auto"' in err and "--allow-auto-arm" in err
+    assert not (root / "etc/systemd/system/mavrl-flight.service").exists()
+    assert main([*args, "--allow-auto-arm"]) == 0
+    text = (root / "etc/systemd/system/mavrl-flight.service").read_text()
+    assert "\nRestart=no\n" in text and "Restart=on-failure" not in text
+    # The shipped example waits for its pilot: the unit restarts a stalled daemon (which commands nothing until the
+    # pilot engages again: tests/test_engage.py).
+    other = tmp_path / "other"
+    assert main(["service", "install", "--root", str(other), "--goal", "0", "30", "2.5"]) == 0
+    assert load_drone_config(other / "etc/mavrl/drone.toml").flight.start == "pilot"
+    assert "\nRestart=on-failure\n" in (other / "etc/systemd/system/mavrl-flight.service").read_text()

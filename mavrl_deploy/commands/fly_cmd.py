@@ -1,4 +1,4 @@
-"""`mavrl fly --config FILE --goal E N U`: the flight daemon against any MAVLink endpoint (the drone, PX4 SITL, `mavrl sim`)."""
+"""`mavrl fly --config FILE [--goal E N U]`: the flight daemon against any MAVLink endpoint (the drone, PX4 SITL, `mavrl sim`)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,17 @@ import sys
 from mavrl_deploy.commands.argtypes import finite_float
 
 DESCRIPTION = """\
-Fly one mission: preflight checks, arm in the companion mode (PX4 OFFBOARD / ArduPilot GUIDED), take off
+[flight] start = "pilot" (the default; --start overrides it): never arm, never switch modes by itself. After
+the preflight checks it streams stand-by setpoints (hold where the vehicle is) and waits. The pilot takes
+off in a position mode and switches to OFFBOARD (PX4) / GUIDED (ArduPilot) by RC switch or ground station:
+the daemon flies the autopilot's mission (uploaded from QGroundControl or MAVSDK; --goal when there is
+none) waypoint by waypoint with the policy, takes "go to" (MAV_CMD_DO_REPOSITION addressed to it) while
+engaged, holds at the last goal, then hands back (Hold / BRAKE). A pilot's switch away releases at once;
+it then waits for the next engage and does not exit. Every event goes to the ground station as STATUSTEXT
+"mavrl: ..." and into the systemd status line (docs/hardware.md, the operator's checklist).
+
+[flight] start = "auto" (dry runs, the sim, benchmarks): fly one mission: preflight checks, arm in the
+companion mode (PX4 OFFBOARD / ArduPilot GUIDED), take off
 to [flight] mission_altitude_m, let the policy fly to the goal (E N U metres in the autopilot's local ENU
 frame), hover, land. Every failsafe of mavrl_deploy/safety.py applies. The camera comes from [camera] model:
 "d435i" = the RealSense (mavrl_deploy/sensors/realsense.py), "sim" = the `mavrl sim` camera socket (--camera).
@@ -16,7 +26,8 @@ frame), hover, land. Every failsafe of mavrl_deploy/safety.py applies. The camer
 Under systemd (Type=notify) it sends READY=1, WATCHDOG=1 from the control loop and STATUS lines.
 SIGTERM or Ctrl-C: land if flying (give up if still on the ground), close the log, exit; a second Ctrl-C
 stops commanding at once (the autopilot's offboard-loss failsafe takes over). Exit status 0 = landed
-and disarmed, 1 = the mission ended otherwise (released to the autopilot, aborted, error).
+and disarmed (start = "pilot": stopped by the signal while waiting), 1 = the mission ended otherwise
+(released to the autopilot, aborted, error).
 """
 
 
@@ -24,8 +35,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fly", help="fly a mission with the flight daemon (hardware or any MAVLink endpoint)",
                        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", required=True, metavar="FILE", help="the drone's calibration file (TOML)")
-    p.add_argument("--goal", required=True, nargs=3, type=finite_float, metavar=("E", "N", "U"),
-                   help="goal in the autopilot's local ENU frame, metres (U = altitude above the local origin)")
+    p.add_argument("--goal", nargs=3, type=finite_float, metavar=("E", "N", "U"), default=None,
+                   help="goal in the autopilot's local ENU frame, metres (U = altitude above the local origin); "
+                        "required with start = \"auto\"; with \"pilot\" the autopilot's mission replaces it")
+    p.add_argument("--start", choices=("pilot", "auto"), default=None,
+                   help="override [flight] start: pilot = wait for the pilot's engage, auto = arm and take off")
     p.add_argument("--log-dir", default=None, metavar="DIR", help="flight log folder (default [logging] directory)")
     p.add_argument("--mavlink", default=None, metavar="URL", help="override [mavlink] url, e.g. udpin:127.0.0.1:14540")
     p.add_argument("--camera", default="unix:/tmp/mavrl-sim-camera.sock", metavar="ADDRESS",
@@ -76,6 +90,11 @@ def _run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = load_drone_config(args.config)
+    if args.start:
+        cfg = dataclasses.replace(cfg, flight=dataclasses.replace(cfg.flight, start=args.start))
+    if args.goal is None and cfg.flight.start != "pilot":
+        print("mavrl fly: --goal E N U is required with [flight] start = \"auto\"", file=sys.stderr)
+        return 2
     if args.mavlink:
         cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, url=args.mavlink))
     if args.log_dir:
@@ -106,7 +125,8 @@ def _run(args: argparse.Namespace) -> int:
     try:
         writer = FlightLogWriter(log_path, clock, cfg.logging,
                                  metadata={"kind": "flight", "config": str(Path(args.config).resolve()), "name": cfg.name,
-                                           "goal_enu_m": " ".join(str(g) for g in args.goal),
+                                           "goal_enu_m": " ".join(str(g) for g in args.goal or ()),
+                                           "start": cfg.flight.start,
                                            **model_metadata(policy.model_dir)})
     except FlightLogError as exc:
         depth.close()
@@ -124,7 +144,9 @@ def _run(args: argparse.Namespace) -> int:
         loop.request_abort(signal.Signals(signum).name)
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    print(f"mavrl fly: {cfg.name} on {cfg.mavlink.url}, goal ENU {args.goal}, log {log_path}", flush=True)
+    goal_text = f"goal ENU {args.goal}" if args.goal else "goals from the autopilot's mission"
+    print(f"mavrl fly: {cfg.name} on {cfg.mavlink.url}, start = {cfg.flight.start}, {goal_text}, log {log_path}",
+          flush=True)
     try:
         result = loop.run()
     except KeyboardInterrupt:
@@ -138,4 +160,5 @@ def _run(args: argparse.Namespace) -> int:
     st = result.stats
     print(f"mavrl fly: ended in {result.phase.value}; tick p50 {st.tick_ms_p50:.2f} ms, p99 {st.tick_ms_p99:.2f} ms, "
           f"overruns {st.overruns}, MPC fallbacks {st.mpc_fallbacks}; log {log_path}", flush=True)
-    return 0 if result.phase == Phase.DONE else 1
+    waited = cfg.flight.start == "pilot" and result.phase == Phase.ABORTED and signals["n"] > 0
+    return 0 if result.phase == Phase.DONE or waited else 1

@@ -46,6 +46,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                            help="mission goal (local ENU, m) written to /etc/mavrl/mavrl.env as MAVRL_GOAL; needed "
                                 "unless that file already sets it")
             c.add_argument("--force", action="store_true", help="overwrite an existing /etc/mavrl/drone.toml")
+            c.add_argument("--allow-auto-arm", action="store_true",
+                           help="install a config with [flight] start = \"auto\" (the daemon arms and takes off by "
+                                "itself at boot); refused without this flag. Such a unit never restarts by itself.")
             c.set_defaults(func=_install)
         else:
             c.add_argument("--purge", action="store_true", help="also remove /etc/mavrl/")
@@ -163,8 +166,13 @@ def _env_sets_goal(path: Path) -> bool:
 
 
 def install(root: Path | None, user: str, config: Path | None, exec_path: Path | None, force: bool,
-            goal: tuple[float, float, float] | None = None) -> int:
-    """Write the unit and the config under root (or /), then run (root None) or print the system commands."""
+            goal: tuple[float, float, float] | None = None, allow_auto_arm: bool = False) -> int:
+    """Write the unit and the config under root (or /), then run (root None) or print the system commands.
+
+    The config flown at boot must wait for its pilot (`[flight] start = "pilot"`: it never arms or switches modes
+    by itself, so a restart of the daemon, even mid-air, commands nothing until the pilot engages again, and it
+    does not exit after a release or a failsafe). `start = "auto"` is refused unless allow_auto_arm; its unit gets
+    Restart=no, so that an exit (any outcome) never starts another flight."""
     from mavrl_deploy.config import CALIBRATION_DIR, load_drone_config
 
     if root is None and os.geteuid() != 0:
@@ -177,7 +185,17 @@ def install(root: Path | None, user: str, config: Path | None, exec_path: Path |
     exe = exec_path or default_exec()
     unit = render_unit(tpl.read_text(encoding="utf-8"), exe, user)
     src_cfg = config or (CALIBRATION_DIR / "example-5inch.toml")
-    load_drone_config(src_cfg)   # never install a file the daemon cannot load (raises ConfigError naming it)
+    dst_existing = _under(base, "/etc/mavrl") / "drone.toml"
+    flown = dst_existing if dst_existing.exists() and not force else Path(src_cfg)
+    cfg = load_drone_config(src_cfg)   # never install a file the daemon cannot load (raises ConfigError naming it)
+    start = load_drone_config(flown).flight.start if flown != Path(src_cfg) else cfg.flight.start
+    if start == "auto" and not allow_auto_arm:
+        raise ServiceError(f"{flown}: [flight] start = \"auto\" arms and takes off by itself as soon as the service "
+                           "starts (at every boot); a service should wait for its pilot (start = \"pilot\"). "
+                           "Pass --allow-auto-arm to install it anyway")
+    if start == "auto":
+        unit = unit.replace("Restart=on-failure", "# [flight] start = \"auto\": an exit never starts another flight\n"
+                            "Restart=no")
     env_path = _under(base, ENV_FILE)
     if goal is None and not _env_sets_goal(env_path):
         raise ServiceError(f"{env_path} does not set MAVRL_GOAL and no --goal E N U was given; `mavrl fly` needs a goal")
@@ -232,7 +250,7 @@ def _install(args: argparse.Namespace) -> int:
     try:
         return install(Path(args.root) if args.root else None, args.user, Path(args.config) if args.config else None,
                        Path(args.exec_path) if args.exec_path else None, args.force,
-                       tuple(args.goal) if args.goal else None)
+                       tuple(args.goal) if args.goal else None, args.allow_auto_arm)
     except ServiceError as exc:
         print(f"mavrl service install: {exc}", file=sys.stderr)
         return 1

@@ -9,6 +9,8 @@
 - POLICY: the pilot (pilot.py): the policy at its period, the MPC every tick; with `position_control` (the MPC is
   unhealthy) a hold at the estimated position instead.
 - LAND: the land sequence (commander.LandSequence).
+- STANDBY (start = "pilot"): hold-where-you-are position setpoints while `standby_ok` (engage.py allows it), else
+  nothing; HAND_BACK: the hold target and the request for the autopilot's hold mode (commander.HandBack).
 - RELEASE / NONE: send nothing (the link's heartbeat goes on): the pilot or the autopilot's failsafe has it.
 """
 
@@ -17,7 +19,16 @@ from __future__ import annotations
 import numpy as np
 
 from mavrl_deploy.config import DroneConfig
-from mavrl_deploy.flight.commander import ArmSequence, CommandedTakeoff, LandSequence, LevelClimb, StarvedHold, TakeoffRamp
+from mavrl_deploy.flight.commander import (
+    ArmSequence,
+    CommandedTakeoff,
+    HandBack,
+    LandSequence,
+    LevelClimb,
+    StarvedHold,
+    TakeoffRamp,
+    standby_setpoint,
+)
 from mavrl_deploy.flight.pilot import Pilot
 from mavrl_deploy.flight.ports import FlightLog, Link
 from mavrl_deploy.flight.stats import LoopCounters
@@ -36,6 +47,8 @@ class Actuator:
         self.arm: ArmSequence | None = None
         self.takeoff = self._new_takeoff()
         self.land = LandSequence()
+        self.hand_back = HandBack()
+        self.standby_ok = False                     # start = "pilot": engage.py allows the stand-by stream now
         self.starved_hold = StarvedHold(cfg.safety.brake_speed_m_s)
         self.command_error: str | None = None      # the autopilot's refusal, for the next supervisor step
         self._last_yaw_enu_rad = 0.0                # the yaw of the last level attitude (a hold with no telemetry)
@@ -65,6 +78,8 @@ class Actuator:
             self.takeoff = self._new_takeoff()
         elif phase == Phase.LAND:
             self.land = LandSequence()
+        elif phase in (Phase.HOVER, Phase.STANDBY):
+            self.hand_back = HandBack()
 
     def new_starvation(self) -> None:
         self.starved_hold = StarvedHold(self.cfg.safety.brake_speed_m_s)
@@ -126,7 +141,20 @@ class Actuator:
             hold = self.land.step(now, tm, self.link)
             if hold is not None:
                 self.send_position(now, hold, tm)
+        elif a == Action.STANDBY:
+            self.send_standby(now, tm)
+        elif a == Action.HAND_BACK:
+            target = np.array(d.target_pos_enu_m, dtype=float)
+            target[2] = _above(target[2], d.floor_enu_m)
+            self.send_position(now, PositionTarget(target, np.zeros(3), d.target_yaw_enu_rad), tm)
+            self.hand_back.step(now, tm, self.link)
         # Action.RELEASE / NONE: nothing is sent; the heartbeat goes on in link.poll().
+
+    def send_standby(self, now: float, tm: Telemetry | None) -> None:
+        """The stand-by stream (hold where the vehicle is), only while engage.py allows it."""
+        sp = standby_setpoint(tm) if self.standby_ok else None
+        if sp is not None:
+            self.send_position(now, sp, tm)
 
     def send_position(self, now: float, sp: PositionTarget, tm: Telemetry | None = None) -> None:
         """A brake or hold on the autopilot's position controller; where the companion mode follows no position

@@ -14,6 +14,10 @@
   land mode, then silence (the autopilot lands and disarms; the supervisor sees DONE); a refused request is
   logged and resent every LAND_RETRY_S.
 - the starved hold (`StarvedHold`): brake on the position controller, then hold where the vehicle stopped.
+- start = "pilot": STANDBY (`standby_setpoint`) holds wherever the vehicle is, the stream the autopilot needs to accept
+  the pilot's switch to OFFBOARD / GUIDED (engage.py decides when it may go out); HAND_BACK (`HandBack`) holds the
+  point it was given and requests the autopilot's hold mode (AUTO.LOITER / BRAKE), resent every LAND_RETRY_S until
+  the mode leaves the companion mode. These are the only commands the pilot path ever sends, and only engaged.
 Each returns the setpoint the loop streams this tick (a PositionTarget, or None); arm and land send their
 commands on the link themselves.
 """
@@ -257,6 +261,35 @@ class LandSequence:
         if self.hold_enu_m is None:
             return None
         return PositionTarget(self.hold_enu_m, _ZERO3, self.hold_yaw_enu_rad)
+
+
+def standby_setpoint(telemetry: Telemetry | None) -> PositionTarget | None:
+    """Hold where the vehicle is, facing where it faces (None without a position: nothing to send)."""
+    if telemetry is None or not telemetry.pos_valid or not np.all(np.isfinite(telemetry.pos_enu_m)):
+        return None
+    return PositionTarget(np.array(telemetry.pos_enu_m, dtype=float), _ZERO3, float(telemetry.yaw_enu_rad))
+
+
+class HandBack:
+    """The goal is flown: hold the given point and switch the autopilot to its hold mode (non-blocking)."""
+
+    def __init__(self) -> None:
+        self.attempts = 0
+        self.retry_t_s = -math.inf
+        self._cmd: PendingCommand | None = None
+
+    def step(self, now: float, telemetry: Telemetry | None, link: Link) -> None:
+        if telemetry is not None and not telemetry.mode.is_companion:
+            return               # it holds; the supervisor sees the mode and goes to STANDBY
+        if self._cmd is not None and self._cmd.done and not self._cmd.accepted:
+            log.warning("flight: hand-back request %d failed (%s); retrying", self.attempts, self._cmd.error())
+            self._cmd = None
+        if self._cmd is None and now >= self.retry_t_s:
+            dialect = link.dialect
+            self._cmd = link.send_command(mavlink.MAV_CMD_DO_SET_MODE, dialect.mode_params(dialect.hold_mode),
+                                          f"MAV_CMD_DO_SET_MODE({dialect.hold_mode})")
+            self.attempts += 1
+            self.retry_t_s = now + LAND_RETRY_S
 
 
 class HoldState(enum.Enum):

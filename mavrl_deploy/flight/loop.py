@@ -7,6 +7,13 @@ deadline is an overrun, counted with its size; the schedule then restarts from n
 up), feeds the starvation monitor, sends systemd READY / WATCHDOG / STATUS from inside the tick, turns
 `request_abort()` (SIGTERM) into a supervisor abort (land when flying), and releases the link, the camera and the
 log in `finally`. Build it with `stack.build_stack`.
+
+With `[flight] start = "pilot"` (docs/hardware.md) the same tick also runs the pilot's engage model (engage.py): in
+STANDBY it streams stand-by setpoints only while the monitor allows, the pilot's switch to the companion mode in the
+air engages, and every end of a flight is STANDBY again. It reads the goals from the autopilot's mission (again
+whenever MISSION_CURRENT says the mission changed, in stand-by), takes MAV_CMD_DO_REPOSITION addressed to us while
+engaged (`_take_commands`), and tells the operator every event by STATUSTEXT (PX4 forwards it to the ground
+station); the systemd status line shows the newest one.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mavrl_deploy.config import DroneConfig
+from mavrl_deploy.engage import EngageMonitor, EngageState
 from mavrl_deploy.estimator import Estimator, EstimatorNotReady
 from mavrl_deploy.flight.actuate import Actuator
 from mavrl_deploy.flight.guards import DepthGuard, StarvationMonitor
@@ -27,6 +35,8 @@ from mavrl_deploy.flight.ports import Clock, FlightLog, Link, Policy
 from mavrl_deploy.flight.realtime import IdleWait, RealtimeSection, TickGate, collect_garbage
 from mavrl_deploy.flight.service import ServiceHeartbeat
 from mavrl_deploy.flight.stats import FlightResult, LoopCounters, TrajectoryRecorder
+from mavrl_deploy.mavlink.mission import MissionError, goal_from_reposition, waypoints_from_items
+from mavrl_deploy.mavlink.wire import mavlink
 from mavrl_deploy.records import EventCode, Phase, StateEstimate, Telemetry
 from mavrl_deploy.safety import Supervisor
 from mavrl_deploy.sensors.worker import AttitudeHistory, DepthWorker
@@ -43,6 +53,11 @@ LINK_STATS_PERIOD_S = 1.0
 # policy step, and PX4's onboard link default for LOCAL_POSITION_NED is 30 Hz.
 TELEMETRY_STREAM_HZ = 50.0
 _LOG_ERROR = 4      # the log writer's foxglove.Log level of a failed tick
+# An event's severity -> the STATUSTEXT severity the operator sees it with.
+_TEXT_SEVERITY = {0: mavlink.MAV_SEVERITY_INFO, 1: mavlink.MAV_SEVERITY_NOTICE, 2: mavlink.MAV_SEVERITY_WARNING,
+                  3: mavlink.MAV_SEVERITY_ERROR}
+# The phases in which the pilot has given us the vehicle (a DO_REPOSITION is taken only then).
+_ENGAGED_PHASES = frozenset({Phase.AVOID, Phase.GOAL_REACHED, Phase.HOVER, Phase.BRAKE})
 
 
 @dataclass(frozen=True)
@@ -96,6 +111,10 @@ class FlightLoop:
         self._consecutive_errors = 0
         self._closed = False
         self._log_failure_reported = False
+        self._pilot_start = p.cfg.flight.start == "pilot"
+        self._engage = EngageMonitor("the companion mode")
+        self._mission_seen: tuple[int, int] | None | bool = False     # MISSION_CURRENT at the last read (False: none)
+        self._operator_line = ""
 
     def request_abort(self, reason: str = "abort requested") -> None:
         """Land if flying, give up if on the ground; safe to call from a signal handler."""
@@ -131,21 +150,104 @@ class FlightLoop:
         est = self._estimate(now)
         if self._abort_reason is not None:
             self.supervisor.request_abort(self._abort_reason)
+        engaged = self._engage_step(now, tm) if self._pilot_start else False
         out = self.supervisor.step(SupervisorInputs(
             now_s=now, telemetry=tm, depth_t_s=self._depth_stamp(), policy_ok=self._pilot.policy_ok,
             mpc_ok=self._pilot.mpc_ok, command_error=self._actuator.pop_command_error(),
             depth_problem=self._depth_guard.problem, frame_shift_enu_m=frame_shift,
             mpc_fail_streak=self._pilot.mpc_streak.ticks, mpc_fail_reason=self._pilot.mpc_streak.last_reason,
-            estimate_ok=est is not None, starved_since_s=self.starvation.starved_since_s))
-        for ev in out.events:
-            self.log.log_event(ev)
-            log.log(ev.code.severity.log_level, "%s", ev)
+            estimate_ok=est is not None, starved_since_s=self.starvation.starved_since_s, engaged=engaged))
+        self._report(out.events)
         if out.phase != self._phase:
             self._enter_phase(out.phase, now)
+        if self._pilot_start:
+            if out.phase == Phase.STANDBY and self._engage.state is EngageState.ENGAGED:
+                self._engage.silence("the flight ended without the pilot")   # e.g. telemetry lost: wait for a switch
+            self._actuator.standby_ok = self._engage.state is EngageState.STANDBY
+            self.goal_enu_m = self.supervisor.goal_enu_m
         self._actuator.execute(out.directive, now, tm, est, self.goal_enu_m)
         self._check_log(now)
         self._account(now, t0, c0, out.phase)
         return out
+
+    # -- start = "pilot" ---------------------------------------------------------------------------
+
+    def _engage_step(self, now: float, tm: Telemetry | None) -> bool:
+        """The engage monitor, the ground station's commands and the mission; True when the pilot engaged us now."""
+        if self.phase == Phase.PREFLIGHT:
+            return False                # nothing streams before the preflight passed: no engage can happen
+        step = self._engage.step(tm)
+        self._take_commands(tm)
+        if self.phase == Phase.STANDBY and tm is not None:
+            self._read_mission_if_new(now)
+        return step.event == "engaged" and self.phase == Phase.STANDBY
+
+    def _read_mission_if_new(self, now: float) -> None:
+        """In stand-by: (re)read the autopilot's mission when MISSION_CURRENT says it changed (or once, if the
+        autopilot never sends MISSION_CURRENT); its waypoints become the goals."""
+        current = self.link.mission_current
+        home = self.link.home_global
+        if home is None or self._mission_seen == current or (current is None and self._mission_seen is None):
+            return
+        self._mission_seen = current
+        if current is not None and current[1] in (0, 0xFFFF):
+            return                      # no mission on the autopilot: --goal (if given) stays the goal
+        try:
+            items = self.link.read_mission(on_wait=lambda: self._actuator.send_standby(self.clock.now(),
+                                                                                       self.link.telemetry))
+            plan = waypoints_from_items(items, home)
+        except MissionError as exc:
+            self._tell(now, mavlink.MAV_SEVERITY_WARNING, f"mission not flown: {exc}")
+            return
+        goals = [w.pos_enu_m for w in plan.waypoints]
+        problems = [(w.seq, p) for w in plan.waypoints if (p := self.supervisor.goal_problem(w.pos_enu_m))]
+        if problems:
+            seq, why = problems[0]
+            self._tell(now, mavlink.MAV_SEVERITY_WARNING, f"mission not flown: item {seq}: {why}")
+            return
+        if goals:
+            self._report(self.supervisor.set_goals(goals, f"mission of {len(goals)} waypoint(s) read from the autopilot"))
+
+    def _take_commands(self, tm: Telemetry | None) -> None:
+        """Commands addressed to us (a ground station's DO_REPOSITION forwarded by the autopilot): answered each."""
+        for msg in self.link.take_commands():
+            if msg.command != mavlink.MAV_CMD_DO_REPOSITION:
+                self.link.ack_command(msg, mavlink.MAV_RESULT_UNSUPPORTED)
+                continue
+            now = self.clock.now()
+            if self.phase not in _ENGAGED_PHASES or tm is None:
+                self.link.ack_command(msg, mavlink.MAV_RESULT_TEMPORARILY_REJECTED)
+                self._tell(now, mavlink.MAV_SEVERITY_NOTICE, "go-to refused: not engaged (switch to the companion "
+                           "mode first)")
+                continue
+            home = self.link.home_global
+            try:
+                if home is None:
+                    raise MissionError("DO_REPOSITION: no HOME_POSITION from the autopilot yet")
+                goal = goal_from_reposition(msg, home, tm.pos_enu_m)
+                problem = self.supervisor.goal_problem(goal)
+                if problem is not None:
+                    raise MissionError(f"DO_REPOSITION: {problem}")
+            except MissionError as exc:
+                self.link.ack_command(msg, mavlink.MAV_RESULT_DENIED)
+                self._tell(now, mavlink.MAV_SEVERITY_WARNING, f"go-to refused: {exc}")
+                continue
+            self.link.ack_command(msg, mavlink.MAV_RESULT_ACCEPTED)
+            self._report(self.supervisor.set_goals([goal], f"go-to from system {msg.get_srcSystem()}"))
+
+    def _report(self, events) -> None:
+        """Events into the log and the journal; with start = "pilot" to the operator too (STATUSTEXT)."""
+        for ev in events:
+            self.log.log_event(ev)
+            log.log(ev.code.severity.log_level, "%s", ev)
+            if self._pilot_start:
+                self._tell(ev.t_s, _TEXT_SEVERITY.get(int(ev.code.severity), mavlink.MAV_SEVERITY_INFO),
+                           f"{ev.code}: {ev.reason}")
+
+    def _tell(self, now: float, severity: int, text: str) -> None:
+        self._operator_line = f"mavrl: {text}"
+        self.link.send_statustext(severity, self._operator_line)
+        self._heartbeat.phase_changed(now, self._status_text())
 
     def _ingest(self, snapshots: list[Telemetry]) -> None:
         """Telemetry snapshots into the estimator, the log, the attitude history and the trajectory."""
@@ -223,8 +325,9 @@ class FlightLoop:
         tm = self.link.telemetry
         where = "" if tm is None else f", alt {tm.pos_enu_m[2]:.1f} m, mode {tm.mode.name}"
         d = "" if tm is None else f", goal {float(np.linalg.norm(self.goal_enu_m[:2] - tm.pos_enu_m[:2])):.1f} m"
+        line = f"; {self._operator_line}" if self._operator_line else ""
         return (f"{self.phase.value}{where}{d}; ticks {self.stats.ticks}, overruns {self.stats.overruns}, "
-                f"MPC fallbacks {self.stats.mpc_fallbacks}")
+                f"MPC fallbacks {self.stats.mpc_fallbacks}{line}")
 
     # -- between ticks ----------------------------------------------------------------------------
 

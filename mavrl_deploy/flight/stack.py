@@ -27,14 +27,18 @@ from mavrl_deploy.sensors.worker import AttitudeHistory, DepthWorker
 def build_stack(cfg: DroneConfig, *, link: Link, depth_source: DepthSource, policy: Policy, mpc: Mpc, log: FlightLog,
                 clock: Clock, goal_enu_m, notifier: Notifier | None = None, auto_start: bool = True,
                 depth_thread: bool | None = None) -> FlightLoop:
-    """A FlightLoop flying to goal_enu_m (E, N, U m in the autopilot's local frame) on these ports.
+    """A FlightLoop flying to goal_enu_m (E, N, U m in the autopilot's local frame) on these ports; with
+    `[flight] start = "pilot"` goal_enu_m may be None (the goals come from the autopilot's mission).
 
     The loop is real time when the clock is a MonotonicClock (its thread prioritised, telemetry taken in between
     ticks from the link's descriptor), virtual otherwise (lockstep). depth_thread: preprocess depth in a worker
     thread (default: when real time) or, False, in the loop's thread just before each tick (deterministic lockstep
     flights; still outside the tick's timing). auto_start: arm as soon as the preflight passes."""
-    goal = np.asarray(goal_enu_m, dtype=float).reshape(-1)
-    if goal.shape != (3,) or not np.all(np.isfinite(goal)):
+    if goal_enu_m is None and cfg.flight.start != "pilot":
+        raise ValueError("build_stack: no goal_enu_m; only [flight] start = \"pilot\" takes its goals from the "
+                         "ground station's mission")
+    goal = np.full(3, np.nan) if goal_enu_m is None else np.asarray(goal_enu_m, dtype=float).reshape(-1)
+    if goal_enu_m is not None and (goal.shape != (3,) or not np.all(np.isfinite(goal))):
         raise ValueError(f"build_stack: goal_enu_m = {goal_enu_m!r}; expected three finite numbers (E, N, U) in metres")
     if policy.manifest is not None:     # the model flown must be the one trained for this config (model_fit.py)
         check_model_fits_config(policy.manifest, cfg, str(policy.model_dir))
@@ -53,7 +57,8 @@ def build_stack(cfg: DroneConfig, *, link: Link, depth_source: DepthSource, poli
     pilot = Pilot(cfg, link, policy, mpc, log, estimator, depth, depth_guard, counters, period_s)
     return FlightLoop(LoopParts(
         cfg=cfg, link=link, depth=depth, policy=policy, log=log, clock=clock, real_time=real_time, goal_enu_m=goal,
-        supervisor=Supervisor(cfg.safety, cfg.flight, goal, start_t_s=clock.now(), auto_start=auto_start),
+        supervisor=Supervisor(cfg.safety, cfg.flight, None if goal_enu_m is None else goal, start_t_s=clock.now(),
+                              auto_start=auto_start),
         estimator=estimator, counters=counters, gate=gate, depth_guard=depth_guard, pilot=pilot,
         actuator=Actuator(cfg, link, log, pilot, counters), starvation=StarvationMonitor(cfg.flight),
         heartbeat=ServiceHeartbeat(notifier), attitudes=attitudes))
