@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mavrl_deploy.config import FlightConfig, SafetyConfig
+from mavrl_deploy.pilot_goals import PilotGoals
 from mavrl_deploy.preflight import preflight_checks
 from mavrl_deploy.records import (  # Phase, EventCode, SupervisorEvent: the supervisor's vocabulary, from here too
     EventCode,
@@ -122,14 +123,10 @@ FAILSAFE_TABLE: tuple[Failsafe, ...] = (
     Failsafe(EventCode.GOAL_REACHED, "within `flight.goal_tolerance_m` of the goal", "GOAL_REACHED: brake and hold"),
     Failsafe(EventCode.HOVER_DONE, "hovered `safety.hover_s`", "LAND; start = \"pilot\": hand back (the autopilot's "
              "hold mode)"),
-    Failsafe(EventCode.ENGAGED, "start = \"pilot\": the pilot switched to OFFBOARD / GUIDED in the air while we "
-             "streamed stand-by setpoints", "AVOID towards the current goal; with no goal, hand back at once"),
-    Failsafe(EventCode.WAYPOINT_REACHED, "within `flight.goal_tolerance_m` of a waypoint that is not the last",
-             "AVOID on towards the next one (a note)"),
-    Failsafe(EventCode.NEW_GOAL, "a DO_REPOSITION addressed to us, or a new mission read in stand-by",
-             "the goals replaced; holding at the last goal: AVOID to the new one"),
-    Failsafe(EventCode.HANDED_BACK, "start = \"pilot\": the autopilot took its hold mode after our request",
-             "STANDBY: waiting for the next engage"),
+    Failsafe(EventCode.ENGAGED, "the pilot's switch to OFFBOARD / GUIDED in the air", "AVOID; no goal: hand back"),
+    Failsafe(EventCode.WAYPOINT_REACHED, "at a waypoint that is not the last", "AVOID to the next one (a note)"),
+    Failsafe(EventCode.NEW_GOAL, "a DO_REPOSITION to us, a new mission in stand-by", "the goals replaced; AVOID"),
+    Failsafe(EventCode.HANDED_BACK, "the autopilot took its hold mode at our request", "STANDBY"),
 )
 
 
@@ -143,7 +140,7 @@ def failsafe_table_markdown() -> str:
 # --- the state machine ------------------------------------------------------------------------------
 
 
-class Supervisor:
+class Supervisor(PilotGoals):
     """The flight's state machine. Call `step()` once per control tick with that tick's inputs."""
 
     def __init__(self, safety: SafetyConfig, flight: FlightConfig, goal_enu_m, start_t_s: float = 0.0,
@@ -280,79 +277,15 @@ class Supervisor:
         if not failing and self._start_requested:
             self._origin = frozen_array(tm.pos_enu_m)
             self._yaw = float(tm.yaw_enu_rad)
-            if self.pilot:
-                self._go(Phase.STANDBY, EventCode.PREFLIGHT_OK, f"preflight passed at ENU "
-                         f"{np.round(self._origin, 2).tolist()}; waiting for the pilot to engage (take off in a "
-                         "position mode, then switch to the companion mode)")
-            else:
-                self._go(Phase.ARM, EventCode.PREFLIGHT_OK,
-                         f"preflight passed at ENU {np.round(self._origin, 2).tolist()}; arming")
+            then = ("waiting for the pilot to engage (take off in a position mode, then switch to the companion mode)"
+                    if self.pilot else "arming")
+            self._go(Phase.STANDBY if self.pilot else Phase.ARM, EventCode.PREFLIGHT_OK,
+                     f"preflight passed at ENU {np.round(self._origin, 2).tolist()}; {then}")
         elif self._now - self._phase_t0 > self.safety.preflight_timeout_s and not self.pilot:
             # start = "pilot" keeps waiting: it commands nothing, and the pilot may come much later
             detail = "; ".join(f"{c.name}: {c.detail}" for c in checks if not c.ok) or "start was never requested"
             self._go(Phase.ABORTED, EventCode.PREFLIGHT_TIMEOUT,
                      f"preflight did not pass within {self.safety.preflight_timeout_s} s ({detail})")
-
-    def _step_standby(self, inp: SupervisorInputs) -> None:
-        if self._abort_reason is not None:
-            self._go(Phase.ABORTED, EventCode.ABORT_REQUESTED, f"{self._abort_reason} while waiting for the pilot")
-            return
-        if not inp.engaged:
-            return
-        tm = inp.telemetry
-        if self._goal_index >= len(self._goals):    # the last goal was flown: the next engage flies them again
-            self._goal_index = 0
-        if not self._goals:
-            self._set_hold(tm)
-            self._handing_back = True
-            self._go(Phase.HOVER, EventCode.ENGAGED, f"engaged in {tm.mode.name}, but there is no goal (no mission "
-                     "uploaded, no --goal): handing back at once")
-            return
-        self.goal_enu_m = self._goals[self._goal_index]
-        self._avoid_t0 = self._now
-        self._go(Phase.AVOID, EventCode.ENGAGED, f"engaged in {tm.mode.name} at ENU "
-                 f"{np.round(tm.pos_enu_m, 1).tolist()}; flying to {self._goal_name()} "
-                 f"ENU {np.round(self.goal_enu_m, 1).tolist()}")
-
-    def set_goals(self, goals, why: str) -> list[SupervisorEvent]:
-        """Replace the goals (a mission read from the autopilot, a DO_REPOSITION): flown in order from the first.
-        Engaged and holding at the last goal, the vehicle flies on to the new one. Returns the events it raised."""
-        new = tuple(frozen_array(g) for g in goals)
-        if not new:
-            return []
-        first = len(self.events)
-        self._goals, self._goal_index = new, 0
-        self.goal_enu_m = new[0]
-        if self.phase in (Phase.GOAL_REACHED, Phase.HOVER) and self.pilot:
-            self._handing_back = False
-            self._avoid_t0 = self._now
-            self._go(Phase.AVOID, EventCode.NEW_GOAL, f"{why}: flying to ENU {np.round(self.goal_enu_m, 1).tolist()}")
-        else:
-            self._event(self.phase, EventCode.NEW_GOAL, f"{why}: goal ENU {np.round(self.goal_enu_m, 1).tolist()}"
-                        + (f" and {len(new) - 1} more" if len(new) > 1 else ""))
-        return self.events[first:]
-
-    @property
-    def goals(self) -> tuple[np.ndarray, ...]:
-        return self._goals
-
-    def goal_problem(self, goal_enu_m) -> str | None:
-        """Why a goal from the ground station may not be flown (outside the geofence around the origin), or None."""
-        g = np.asarray(goal_enu_m, dtype=float)
-        if g.shape != (3,) or not np.all(np.isfinite(g)):
-            return f"goal {g.tolist()} is not a finite (E, N, U) point"
-        if self._origin is None:
-            return "no origin yet (the preflight has not passed)"
-        s = self.safety
-        d = float(np.linalg.norm(g[:2] - self._origin[:2]))
-        up = float(g[2] - self._origin[2])
-        if d > s.geofence_radius_m or not s.geofence_min_alt_m <= up <= s.geofence_max_alt_m:
-            return (f"goal {d:.1f} m from the origin, {up:.1f} m up: outside the fence ({s.geofence_radius_m} m, "
-                    f"[{s.geofence_min_alt_m}, {s.geofence_max_alt_m}] m)")
-        return None
-
-    def _goal_name(self) -> str:
-        return f"waypoint {self._goal_index + 1} of {len(self._goals)}" if len(self._goals) > 1 else "the goal"
 
     def _step_arm(self, inp: SupervisorInputs) -> None:
         tm = inp.telemetry
@@ -447,15 +380,9 @@ class Supervisor:
 
     def _nominal_avoid(self, inp: SupervisorInputs, tm) -> None:
         d = float(np.linalg.norm(self.goal_enu_m[:2] - tm.pos_enu_m[:2]))
-        if d < self.flight.goal_tolerance_m and self._goal_index + 1 < len(self._goals):
-            reached = self._goal_name()
-            self._goal_index += 1
-            self.goal_enu_m = self._goals[self._goal_index]
-            self._event(self.phase, EventCode.WAYPOINT_REACHED, f"{reached} reached ({d:.2f} m); flying to "
-                        f"{self._goal_name()} ENU {np.round(self.goal_enu_m, 1).tolist()}")
+        if d < self.flight.goal_tolerance_m and self._next_waypoint(d):
             return
         if d < self.flight.goal_tolerance_m:
-            self._goal_index = len(self._goals)
             self._set_hold(tm)
             self._go(Phase.GOAL_REACHED, EventCode.GOAL_REACHED, f"{d:.2f} m from the goal (tolerance "
                      f"{self.flight.goal_tolerance_m} m); braking")
@@ -472,10 +399,7 @@ class Supervisor:
 
     def _nominal_hover(self, inp: SupervisorInputs, tm) -> None:
         if self.pilot:
-            if self._now - self._phase_t0 >= self.safety.hover_s and not self._handing_back:
-                self._handing_back = True
-                self._event(self.phase, EventCode.HOVER_DONE, f"hovered {self.safety.hover_s} s; handing back to the "
-                            "autopilot's hold mode")
+            self._hover_then_hand_back()
             return
         if self._now - self._phase_t0 >= self.safety.hover_s:
             self._go(Phase.LAND, EventCode.HOVER_DONE, f"hovered {self.safety.hover_s} s; landing")

@@ -17,7 +17,7 @@ from mavrl_deploy.safety import FAILSAFE_TABLE, failsafe_table_markdown
 
 ROOT = Path(__file__).resolve().parent.parent
 FLIGHT = sorted((ROOT / "mavrl_deploy" / "flight").glob("*.py"))
-LOOP_SOURCES = [ROOT / "mavrl_deploy" / "safety.py", *FLIGHT]
+LOOP_SOURCES = [ROOT / "mavrl_deploy" / "safety.py", ROOT / "mavrl_deploy" / "pilot_goals.py", *FLIGHT]
 FAULTS_MD = ROOT / "docs" / "faults.md"
 
 
