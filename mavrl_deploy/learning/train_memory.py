@@ -19,6 +19,7 @@ import torch.nn.functional as F
 
 from mavrl_deploy.learning.collect import load_sequences, sequence_files
 from mavrl_deploy.learning.memory import MemoryLSTM
+from mavrl_deploy.learning.recon_errors import TERM_NAMES, reconstruction_errors
 from mavrl_deploy.learning.resumable import budget_stop, load_train_state, save_train_state, save_weights, state_path
 from mavrl_deploy.learning.runio import LOG, append_csv, mark_done, plot_curves, write_json
 from mavrl_deploy.learning.stages import MEMORY_DIR, VAE_DIR, load_trained_memory, load_trained_vae
@@ -26,7 +27,6 @@ from mavrl_deploy.learning.train_config import MemoryConfig, TrainConfig
 from mavrl_deploy.learning.train_vae import split_files
 from mavrl_deploy.learning.vae import VAE
 
-TERM_NAMES = ("past", "current", "future")
 # The frozen decoder's forward + backward in the training loss runs under bf16 autocast: 1.8x less CPU on this
 # machine (AMX), gradients within ~1% of fp32; the loss, the LSTM, the head and the evaluation stay fp32.
 TRAIN_DECODER_AUTOCAST = torch.bfloat16
@@ -99,20 +99,12 @@ def evaluate_memory(memory: MemoryLSTM, vae: VAE, data: dict[str, np.ndarray], l
     rows = np.arange(len(lat))
     per_seq = max(1, max_targets // max(1, len(rows)))
     bi, ti = _targets(valid, rows, per_seq, rng)
-    errs: dict[str, list[float]] = {n: [] for n, on in zip(TERM_NAMES, mc.recon_terms, strict=True) if on}
-    loss = 0.0
     with torch.inference_mode():
         z = run_lstm(memory, torch.from_numpy(lat), torch.from_numpy(data["x_t"]), torch.from_numpy(data["starts"]))
         rec_lat = memory.reconstruct_latents(z[torch.from_numpy(bi), torch.from_numpy(ti)])
-        for i, (name, on) in enumerate(zip(TERM_NAMES, mc.recon_terms, strict=True)):
-            if not on:
-                continue
-            shift = (i - 1) * mc.horizon_steps
-            for s in range(0, len(bi), 64):
-                target = _term_images(data["images"], rows, bi[s:s + 64], ti[s:s + 64], shift)
-                pred = vae.decode(rec_lat[s:s + 64, i])
-                loss += float(F.mse_loss(pred, target, reduction="sum")) / (65536.0 * len(bi))
-                errs[name] += ((pred - target).abs().flatten(1).mean(1) * 255.0).tolist()
+    loss, errs, _ = reconstruction_errors(
+        vae, rec_lat, mc.recon_terms, mc.horizon_steps,
+        lambda shift, s, e: _term_images(data["images"], rows, bi[s:e], ti[s:e], shift))
     table = {n: (float(np.mean(v)), float(np.std(v))) for n, v in errs.items() if v}
     return {"loss": loss, "table": table, "n_targets": int(len(bi))}
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from mavrl_deploy.learning.finetune.packing import Packed
-from mavrl_deploy.learning.train_memory import TERM_NAMES
+from mavrl_deploy.learning.recon_errors import TERM_NAMES
 
 
 def plot_reconstructions(path: Path, val: Packed, targets: np.ndarray, horizon: int, before: dict, after: dict,

@@ -25,8 +25,8 @@ from mavrl_deploy.learning.finetune.stages import finetune_memory, finetune_vae
 from mavrl_deploy.learning.finetune.table2 import eval_targets, table2
 from mavrl_deploy.learning.folder_swap import swap_into_place
 from mavrl_deploy.learning.memory import MemoryLSTM
+from mavrl_deploy.learning.recon_errors import TERM_NAMES
 from mavrl_deploy.learning.runio import read_json, write_json
-from mavrl_deploy.learning.train_memory import TERM_NAMES
 from mavrl_deploy.learning.vae import VAE
 
 

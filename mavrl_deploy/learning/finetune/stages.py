@@ -16,9 +16,10 @@ from mavrl_deploy.learning.finetune.config import FinetuneConfig, FinetuneError
 from mavrl_deploy.learning.finetune.packing import Packed, encode_images, image_batch, padded_batch, target_mask
 from mavrl_deploy.learning.finetune.table2 import eval_targets, table2, vae_heldout_loss
 from mavrl_deploy.learning.memory import MemoryLSTM
+from mavrl_deploy.learning.recon_errors import TERM_NAMES
 from mavrl_deploy.learning.resumable import budget_stop, load_train_state, save_train_state, save_weights
 from mavrl_deploy.learning.runio import append_csv, plot_curves, read_json, write_json
-from mavrl_deploy.learning.train_memory import TERM_NAMES, recon_loss, run_lstm
+from mavrl_deploy.learning.train_memory import recon_loss, run_lstm
 from mavrl_deploy.learning.vae import VAE, vae_loss
 
 

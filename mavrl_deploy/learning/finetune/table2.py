@@ -6,12 +6,12 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from mavrl_deploy.learning.finetune.config import FinetuneError
 from mavrl_deploy.learning.finetune.packing import Packed, encode_images, image_batch, padded_batch, target_mask
 from mavrl_deploy.learning.memory import MemoryLSTM
-from mavrl_deploy.learning.train_memory import TERM_NAMES, run_lstm
+from mavrl_deploy.learning.recon_errors import reconstruction_errors
+from mavrl_deploy.learning.train_memory import run_lstm
 from mavrl_deploy.learning.vae import VAE, vae_loss
 
 
@@ -45,23 +45,11 @@ def table2(vae: VAE, memory: MemoryLSTM, p: Packed, targets: np.ndarray, lat: np
     if lat is None:
         lat = encode_images(vae, p.images)
     z = memory_latents(memory, p, lat)
-    errs: dict[str, list[float]] = {}
-    loss = 0.0
-    examples: dict[str, np.ndarray] = {}
     with torch.inference_mode():
         rec_lat = memory.reconstruct_latents(torch.from_numpy(z[targets]))
-        for i, (name, on) in enumerate(zip(TERM_NAMES, memory.recon_terms, strict=True)):
-            if not on:
-                continue
-            shift = (i - 1) * memory.horizon_steps
-            errs[name] = []
-            for s in range(0, len(targets), 64):
-                tgt = image_batch(p.images, targets[s:s + 64] + shift)
-                pred = vae.decode(rec_lat[s:s + 64, i])
-                loss += float(F.mse_loss(pred, tgt, reduction="sum")) / (tgt[0].numel() * len(targets))
-                errs[name] += ((pred - tgt).abs().flatten(1).mean(1) * 255.0).tolist()
-                if s == 0 and keep_examples:
-                    examples[name] = (pred[:keep_examples, 0].numpy() * 255.0).round().clip(0, 255).astype(np.uint8)
+    loss, errs, examples = reconstruction_errors(
+        vae, rec_lat, memory.recon_terms, memory.horizon_steps,
+        lambda shift, s, e: image_batch(p.images, targets[s:e] + shift), keep_examples)
     table = {n: (float(np.mean(v)), float(np.std(v))) for n, v in errs.items()}
     return {"loss": loss, "table": table, "n_targets": int(len(targets)), "examples": examples}
 
