@@ -73,7 +73,7 @@ def test_lean_limit_from_angle_max():
     assert d.lean_limit_deg(math.nan) == 30.0 and math.isinf(Px4Dialect().lean_limit_deg(2500.0))
 
 
-def test_guided_takeoff_sends_nav_takeoff_then_nothing_until_the_climb_is_done(sim):
+def test_guided_takeoff_sends_nav_takeoff_then_nothing_until_off_the_ground(sim):
     sim.run(1.0)
     sim.link.request_telemetry_streams(50.0)
     sim.run(1.0)
@@ -84,15 +84,26 @@ def test_guided_takeoff_sends_nav_takeoff_then_nothing_until_the_climb_is_done(s
     out, errors = [], []
 
     def tick():
-        sp, err = takeoff.step(sim.clock.now(), sim.link.telemetry, sim.link, target, 0.0, np.array([10.0, 0.0, 2.5]))
+        sp, err = takeoff.step(sim.clock.now(), sim.link.telemetry, sim.link, target, 0.0, np.array([0.0, 10.0, 2.5]))
         out.append(sp)
         errors.append(err)
 
-    sim.run(8.0, tick)
+    def tick_and_send():
+        tick()
+        if out[-1] is not None:
+            sim.link.send_position_target(pos_enu_m=out[-1].pos_enu_m, vel_enu_m_s=out[-1].vel_enu_m_s,
+                                          yaw_enu_rad=out[-1].yaw_enu_rad)
+            lifted.append(float(sim.ap.state.pos_enu_m[2]))
+
+    lifted: list[float] = []
+    sim.run(8.0, tick_and_send)
     assert [c[4] for c in sim.ap.command_log if c[4] == mavlink.MAV_CMD_NAV_TAKEOFF] == [mavlink.MAV_CMD_NAV_TAKEOFF]
-    assert all(sp is None for sp in out) and not any(errors)     # no target to cancel ArduCopter's take-off
-    assert takeoff.state is CommandedTakeoffState.CLIMBING
-    assert abs(float(sim.ap.state.pos_enu_m[2]) - 2.5) < 0.2 and sim.ap.armed
+    assert not any(errors) and out[0] is None and lifted and min(lifted) >= 0.3   # no target before lift-off
+    assert takeoff.state is CommandedTakeoffState.STREAMING and sim.ap.targets_ignored_landed == 0
+    st = sim.ap.state
+    assert abs(float(st.pos_enu_m[2]) - 2.5) < 0.2 and sim.ap.armed
+    w, x, y, z = st.q_enu_flu
+    assert abs(math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) - math.pi / 2) < 0.1   # facing the goal (north)
 
 
 def test_guided_takeoff_refused_is_the_supervisors_command_error(sim):

@@ -8,7 +8,8 @@
 - TAKEOFF (`TakeoffRamp`): the autopilot's own position controller, the altitude target ramped at
   flight.takeoff_speed_m_s, the vehicle turned to face the goal. ArduPilot (`CommandedTakeoff`): GUIDED ignores
   position targets while landed, so on the ground GUIDED takes off on MAV_CMD_NAV_TAKEOFF and we send no target
-  until the climb is done (one sent before lift-off cancels ArduCopter's take-off); GUIDED_NOGPS climbs on a level
+  until it is off the ground (one sent before lift-off cancels ArduCopter's take-off), then the ramp turns it to
+  face the goal on the way up; GUIDED_NOGPS climbs on a level
   attitude target with the climb rate in the thrust field (`LevelClimb`), slowing into the target altitude.
 - LAND (`LandSequence`): DO_SET_MODE(land mode), holding where the landing began until the autopilot reports the
   land mode, then silence (the autopilot lands and disarms; the supervisor sees DONE); a refused request is
@@ -42,6 +43,8 @@ ARM_STREAM_S = 1.5
 # A TEMPORARILY_REJECTED arm (PX4: setpoints not fresh yet) is retried this often, this far apart.
 ARM_RETRIES = 3
 ARM_RETRY_S = 0.5
+# GUIDED take-off: this far above where it began and no longer ON_GROUND, ArduCopter is off the ground.
+LIFTED_OFF_M = 0.3
 # GUIDED_NOGPS take-off: climb rate per metre below the target altitude (capped at flight.takeoff_speed_m_s).
 TAKEOFF_ALT_GAIN_PER_S = 1.0
 # A rejected land-mode request is resent after this long.
@@ -144,6 +147,7 @@ class CommandedTakeoff:
         self.state = CommandedTakeoffState.REQUESTING
         self.ramp = TakeoffRamp(speed_m_s, goal_tolerance_m)
         self._yaw: float | None = None
+        self._z0 = 0.0
         self._cmd: PendingCommand | None = None
 
     def step(self, now: float, telemetry: Telemetry, link: Link, target_enu_m: np.ndarray,
@@ -158,6 +162,7 @@ class CommandedTakeoff:
             climb = float(np.clip(TAKEOFF_ALT_GAIN_PER_S * up_m, -self.speed_m_s, self.speed_m_s))
             return LevelClimb(self._yaw, climb), None
         if self.state is CommandedTakeoffState.REQUESTING:
+            self._z0 = float(telemetry.pos_enu_m[2])
             if telemetry.landed_state != LandedState.ON_GROUND:
                 self.state = CommandedTakeoffState.STREAMING      # in the air: GUIDED follows position targets
             else:
@@ -172,6 +177,11 @@ class CommandedTakeoff:
                 self.state = CommandedTakeoffState.FAILED
                 return None, str(err)
             self.state = CommandedTakeoffState.CLIMBING
+        if (self.state is CommandedTakeoffState.CLIMBING and telemetry.landed_state != LandedState.ON_GROUND
+                and float(telemetry.pos_enu_m[2]) - self._z0 >= LIFTED_OFF_M):
+            # Off the ground (land_complete cleared): GUIDED follows position targets now, and the ramp's turn to
+            # face the goal is what the policy was trained from (NAV_TAKEOFF keeps the heading it had).
+            self.state = CommandedTakeoffState.STREAMING
         if self.state is CommandedTakeoffState.STREAMING:
             return self.ramp.step(now, telemetry, target, default_yaw_enu_rad, goal_enu_m), None
         return None, None
