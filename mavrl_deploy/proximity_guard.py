@@ -43,6 +43,10 @@ MIN_GROUND_SAMPLES = 6
 BRAKE_EXCESS_M_S = 0.5
 # The flight-direction window for the "mostly no data now" test: rays within this angle of the direction.
 WINDOW_HALF_ANGLE_DEG = 12.0
+# Frames remembered for the "seen a moment ago" rule (the newest of the last memory_s: a second of a 30 Hz camera),
+# and the height band around the camera their points are kept in (wider than any corridor).
+MEMORY_FRAMES = 32
+MEMORY_BAND_M = 1.5
 # A remembered unknown region is contradicted by the corridor's ground showing this far beyond it.
 UNKNOWN_CONTRADICTION_M = 0.3
 # Remembered unknown regions kept at most (one is added per check that finds one).
@@ -199,17 +203,29 @@ class ProximityGuard:
     def __init__(self, params: GuardParams) -> None:
         self.p = params
         self._frames: list[FramePoints] = []
+        self._memory_points = np.zeros((0, 3))
         self._unknown: list[tuple[float, np.ndarray]] = []    # (last confirmed, world point) of unknown regions
 
     def reset(self) -> None:
         self._frames.clear()
+        self._memory_points = np.zeros((0, 3))
         self._unknown.clear()
 
     def on_frame(self, depth_mm, intrinsics, cam_pos_enu_m, q_enu_cam, t_s: float, ground_z_m: float = 0.0) -> None:
-        """A new frame with the camera's pose at its exposure (world ENU, q_enu_cam: optical frame -> ENU)."""
+        """A new frame with the camera's pose at its exposure (world ENU, q_enu_cam: optical frame -> ENU). The
+        frames of the last memory_s are kept for the "seen a moment ago" rule, each with only its points near the
+        camera's height (what a level corridor can hold) and at most MEMORY_FRAMES of them."""
         fp = frame_points(depth_mm, intrinsics, cam_pos_enu_m, q_enu_cam, t_s, self.p.depth_min_m, self.p.depth_max_m,
                           ground_z_m=ground_z_m)
-        self._frames = [f for f in self._frames if t_s - f.t_s <= self.p.memory_s and f.t_s < t_s] + [fp]
+        if self._frames:
+            prev = self._frames[-1]
+            band = np.abs(prev.points_enu_m[:, 2] - prev.cam_pos_enu_m[2]) <= MEMORY_BAND_M
+            self._frames[-1] = FramePoints(prev.t_s, prev.cam_pos_enu_m, prev.points_enu_m[band], prev.ground_enu_m[:0],
+                                           prev.ground_missing[:0], prev.rays_enu[:0], prev.ray_missing[:0])
+        kept = [f for f in self._frames if t_s - f.t_s <= self.p.memory_s and f.t_s < t_s][-MEMORY_FRAMES:]
+        self._frames = kept + [fp]
+        # their points in one array: one corridor test per tick however many frames are remembered
+        self._memory_points = np.concatenate([f.points_enu_m for f in kept]) if kept else np.zeros((0, 3))
 
     def _unknown_kept(self, t_s: float, pos: np.ndarray, u: np.ndarray, half: float, shown_to_m: float) -> float:
         """The nearest remembered unknown region still ahead in the corridor. Close up, a wall without a return
@@ -250,11 +266,10 @@ class ProximityGuard:
         d_unknown = min(d_unknown, d_kept)
         if d_unknown < dist:
             dist, kind = d_unknown, "unknown"
-        if len(self._frames) > 1 and window_missing_fraction(newest, u) >= p.unknown_fraction:
-            for f in self._frames[:-1]:
-                d = corridor_distance_m(f.points_enu_m, pos, u, half, half)
-                if d < dist:
-                    dist, kind = d, "memory"
+        if len(self._memory_points) and window_missing_fraction(newest, u) >= p.unknown_fraction:
+            d = corridor_distance_m(self._memory_points, pos, u, half, half)
+            if d < dist:
+                dist, kind = d, "memory"
         self._unknown = self._unknown[-MAX_UNKNOWN_POINTS:]
         if math.isinf(dist):
             return ProximityVerdict(math.inf, u, math.inf, "", speed)

@@ -297,6 +297,8 @@ class EventCode(enum.StrEnum):
     TAKEOFF_TIMEOUT = "takeoff_timeout", Severity.FAILSAFE
     MISSION_TIMEOUT = "mission_timeout", Severity.FAILSAFE
     LOOP_STARVED = "loop_starved", Severity.FAILSAFE
+    PROXIMITY = "proximity", Severity.FAILSAFE
+    TICK_FAILED = "tick_failed", Severity.FAILSAFE
     # the daemon's own parts
     SUPERVISOR_ERROR = "supervisor_error", Severity.ERROR
     LOG_STOPPED = "log_stopped", Severity.ERROR

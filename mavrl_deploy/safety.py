@@ -28,21 +28,20 @@ import numpy as np
 from mavrl_deploy.config import FlightConfig, SafetyConfig
 from mavrl_deploy.pilot_goals import PilotGoals
 from mavrl_deploy.preflight import preflight_checks
-from mavrl_deploy.records import (  # Phase, EventCode, SupervisorEvent: the supervisor's vocabulary, from here too
-    EventCode,
-    Phase,
-    SupervisorEvent,
-)
+from mavrl_deploy.records import EventCode, Phase, SupervisorEvent  # the supervisor's vocabulary, from here too
 from mavrl_deploy.supervisor_io import (
     ALLOWED_TRANSITIONS,
     COMMANDING,
     TERMINAL,
+    TICK_FAIL_BRAKE,
+    TICK_FAIL_LAND_S,
     Action,
     Directive,
     PreflightCheck,
     SupervisorInputs,
     SupervisorOutput,
     frozen_array,
+    loop_faults,
     name_of,
 )
 
@@ -95,8 +94,13 @@ FAILSAFE_TABLE: tuple[Failsafe, ...] = (
              "`brake_timeout_s`; on the ground the preflight check `depth_valid` fails"),
     Failsafe(EventCode.NONFINITE_POLICY, "avoid: a non-finite policy output (actor or encoder)",
              "BRAKE; the policy is stepped on while braking; resume or LAND as above"),
-    Failsafe(EventCode.DEPTH_STALE, "avoid: the newest usable depth older than `safety.depth_stale_s`",
+    Failsafe(EventCode.DEPTH_STALE, "avoid: the newest usable depth (stamps checked where frames enter) older than "
+             "`safety.depth_stale_s`",
              "BRAKE; resume after `brake_recover_s` of health, LAND after `brake_timeout_s`"),
+    Failsafe(EventCode.PROXIMITY, "avoid: the proximity guard finds depth or missing ground in the braking envelope "
+             "(a note when it caps the speed)", "speed toward it capped; BRAKE if that cannot stop; resume or LAND"),
+    Failsafe(EventCode.TICK_FAILED, f"{TICK_FAIL_BRAKE} failed ticks 0.5 s apart at most", f"BRAKE (failed ticks too, "
+             f"a note); after {TICK_FAIL_LAND_S:g} s LAND (every tick failing: the land mode, a note)"),
     Failsafe(EventCode.BRAKE_TIMEOUT, "still faulty (or, after a fence breach, still moving) after `brake_timeout_s`",
              "LAND"),
     Failsafe(EventCode.RECOVERED, "healthy again for `brake_recover_s` while braking", "back to AVOID or TAKEOFF"),
@@ -451,7 +455,7 @@ class Supervisor(PilotGoals):
 
     def _faults(self, inp: SupervisorInputs, phase: Phase) -> list[tuple[EventCode, str]]:
         """What stops `phase` (AVOID or TAKEOFF) from continuing, most severe first."""
-        out = []
+        out = loop_faults(inp, phase)
         if not inp.mpc_ok:
             out.append((EventCode.NONFINITE_MPC, "the MPC output is not finite; braking with the autopilot's position control"))
         mpc_problem = self._mpc_failing(inp)

@@ -52,6 +52,12 @@ class Action(str, enum.Enum):
     STANDBY = "standby"    # start = "pilot", not engaged: hold-where-you-are setpoints, when the engage monitor allows
     HAND_BACK = "hand_back"  # hold at target_pos_enu_m and switch the autopilot to its hold mode (the goal is done)
 
+# The loop's ticks raising this many times in a spell: the supervisor brakes, failed ticks brake themselves
+# (flight/loop.py) ...
+TICK_FAIL_BRAKE = 3
+# ... and a spell this long lands (every tick failing: the loop switches the autopilot to its land mode).
+TICK_FAIL_LAND_S = 1.0
+
 
 @dataclass(frozen=True)
 class Directive:
@@ -87,6 +93,8 @@ class SupervisorInputs:
     estimate_ok: bool = True              # the estimator has a state at now_s
     starved_since_s: float | None = None  # the loop has been starved of CPU since then (None: it is not)
     engaged: bool = False                 # start = "pilot": the pilot engaged us on this tick (engage.py)
+    proximity: str | None = None          # the proximity guard's reason to brake (flight/guards.ProximityWatch)
+    tick_failing: str | None = None       # the loop's ticks keep raising (flight/loop.py), why
 
 
 @dataclass(frozen=True)
@@ -113,3 +121,14 @@ def frozen_array(values) -> np.ndarray:
 def name_of(value) -> str:
     """An enum member's name (or the value itself as text), for event reasons."""
     return str(getattr(value, "name", value))
+
+
+def loop_faults(inp: SupervisorInputs, phase: Phase) -> list[tuple[EventCode, str]]:
+    """The loop's own reasons to brake (the first of Supervisor._faults): ticks that keep failing; in the avoid
+    phase, the proximity guard's."""
+    out = []
+    if inp.tick_failing is not None:
+        out.append((EventCode.TICK_FAILED, f"the loop's ticks are failing ({inp.tick_failing}); braking"))
+    if phase == Phase.AVOID and inp.proximity is not None:
+        out.append((EventCode.PROXIMITY, f"proximity guard: {inp.proximity}; braking"))
+    return out

@@ -1,4 +1,5 @@
-"""The loop's own health measurements, the supervisor's inputs: depth verdict, MPC failure streak, starvation.
+"""The loop's own health measurements, the supervisor's inputs: depth verdict, MPC failure streak, starvation,
+the proximity guard.
 
 The laws (what counts as late telemetry, an unusable frame, a failing solver, a floor, a starved loop long enough
 to land) are the supervisor's (safety.py: its failsafe table); these classes keep the running state they are
@@ -48,6 +49,74 @@ class DepthGuard:
     def unusable(self, seq: int, error: str) -> None:
         log.warning("flight: depth frame %d unusable: %s", seq, error)
         self.problem = error
+
+
+class ProximityWatch:
+    """The proximity guard in the loop (proximity_guard.py, `safety.proximity_guard`): every new frame with the
+    camera's pose at its exposure, then per tick the verdict along the commanded velocity (the estimate's plus
+    the action's acceleration over one policy period). `capping` is true while a spell of capping lasts (it
+    ends after CAP_SPELL_END_S uncapped), so the loop notes each spell once."""
+
+    CAP_SPELL_END_S = 0.5
+
+    def __init__(self, cfg: DroneConfig) -> None:
+        from mavrl_deploy.proximity_guard import GuardParams, ProximityGuard
+
+        self.enabled = bool(cfg.safety.proximity_guard)
+        self.camera = cfg.camera
+        self.params = GuardParams.from_config(cfg)
+        self.guard = ProximityGuard(self.params)
+        self.period_s = cfg.flight.policy_period_s
+        self.verdict = None
+        self.caps = 0              # ticks whose action was capped
+        self.brakes = 0            # ticks that asked the supervisor to brake
+        self._last_cap_s = -math.inf
+        self.capping = False
+
+    def on_frame(self, frame: DepthFrame, est: StateEstimate | None, ground_z_m: float) -> None:
+        if not self.enabled or est is None:
+            return
+        from mavrl_deploy.depth import camera_pose
+
+        cam_pos, q_cam = camera_pose(est.pos_enu_m, est.q_enu_flu, self.camera.position_body_m, self.camera.rpy_body_deg)
+        self.guard.on_frame(frame.depth_mm, frame.intrinsics, cam_pos, q_cam, frame.stamp_s, ground_z_m)
+
+    def check(self, now: float, est: StateEstimate | None, action: PolicyAction | None):
+        """The verdict for this tick (None: off, or no estimate); the capping spell's state follows it."""
+        if not self.enabled or est is None:
+            self.verdict = None
+            return None
+        v = np.array(est.vel_enu_m_s, dtype=float)
+        if action is not None:
+            c, s = math.cos(est.yaw_enu_rad), math.sin(est.yaw_enu_rad)
+            a = action.accel_heading_m_s2
+            v[:2] += np.array([c * a[0] - s * a[1], s * a[0] + c * a[1]]) * self.period_s
+        self.verdict = self.guard.check(est.pos_enu_m, v)
+        if self.verdict.capped:
+            self.caps += 1
+            self._last_cap_s = now
+        self.brakes += int(self.verdict.brake is not None)
+        return self.verdict
+
+    def new_cap_spell(self, now: float) -> bool:
+        """True on the first capped tick of a spell (the loop notes it)."""
+        capped = self.verdict is not None and self.verdict.capped
+        if capped and not self.capping:
+            self.capping = True
+            return True
+        if self.capping and not capped and now - self._last_cap_s > self.CAP_SPELL_END_S:
+            self.capping = False
+        return False
+
+    def limited(self, action: PolicyAction, est: StateEstimate) -> PolicyAction:
+        """The action with the guard's cap toward the obstacle (unchanged when nothing is capped)."""
+        from mavrl_deploy.proximity_guard import proximity_limited_action
+
+        if self.verdict is None or not self.verdict.capped:
+            return action
+        acc = proximity_limited_action(action.accel_heading_m_s2, est.yaw_enu_rad, est.vel_enu_m_s, self.verdict,
+                                       self.params.decel_m_s2)
+        return PolicyAction(acc, action.yaw_rate_rad_s)
 
 
 class MpcFailureStreak:

@@ -29,7 +29,7 @@ from mavrl_deploy.config import DroneConfig
 from mavrl_deploy.engage import EngageMonitor, EngageState
 from mavrl_deploy.estimator import Estimator, EstimatorNotReady
 from mavrl_deploy.flight.actuate import Actuator
-from mavrl_deploy.flight.guards import DepthGuard, StarvationMonitor
+from mavrl_deploy.flight.guards import DepthGuard, ProximityWatch, StarvationMonitor
 from mavrl_deploy.flight.pilot import Pilot
 from mavrl_deploy.flight.ports import Clock, FlightLog, Link, Policy
 from mavrl_deploy.flight.realtime import IdleWait, RealtimeSection, TickGate, collect_garbage
@@ -40,14 +40,27 @@ from mavrl_deploy.mavlink.wire import mavlink
 from mavrl_deploy.records import EventCode, Phase, StateEstimate, Telemetry
 from mavrl_deploy.safety import Supervisor
 from mavrl_deploy.sensors.worker import AttitudeHistory, DepthWorker
-from mavrl_deploy.supervisor_io import COMMANDING, TERMINAL, SupervisorInputs, SupervisorOutput
+from mavrl_deploy.supervisor_io import (
+    COMMANDING,
+    TERMINAL,
+    TICK_FAIL_BRAKE,
+    TICK_FAIL_LAND_S,
+    SupervisorInputs,
+    SupervisorOutput,
+)
 
 log = logging.getLogger(__name__)
 
 # Behind the schedule by more than this many periods: restart it from now (a stall, not jitter).
 RESYNC_PERIODS = 1.0
-# Consecutive tick exceptions (bugs) after which the loop stops commanding and exits.
-MAX_TICK_ERRORS = 20
+# Ticks that raise (a bug, or a part that keeps failing) in a spell (failures under TICK_FAIL_GAP_S apart: a policy
+# that fails every step fails one tick in ten): from TICK_FAIL_BRAKE failures on the supervisor brakes
+# (`tick_failed`) and the failed ticks brake on the autopilot's position control themselves; a spell of
+# TICK_FAIL_LAND_S lands (the supervisor, or, every tick failing, the autopilot's land mode, retried this often);
+# every tick failing, the loop stops once that is accepted, or after TICK_FAIL_EXIT_S.
+TICK_FAIL_GAP_S = 0.5
+TICK_FAIL_LAND_RETRY_S = 1.0
+TICK_FAIL_EXIT_S = 10.0
 LINK_STATS_PERIOD_S = 1.0
 # Position and attitude stream rate asked of the autopilot: the estimator needs several samples per
 # policy step, and PX4's onboard link default for LOCAL_POSITION_NED is 30 Hz.
@@ -82,6 +95,7 @@ class LoopParts:
     starvation: StarvationMonitor
     heartbeat: ServiceHeartbeat
     attitudes: AttitudeHistory | None
+    proximity: ProximityWatch
 
 
 class FlightLoop:
@@ -98,6 +112,7 @@ class FlightLoop:
         self.period_s = 1.0 / p.cfg.flight.setpoint_rate_hz
         self._real_time = p.real_time
         self._depth, self._depth_guard, self._attitudes = p.depth, p.depth_guard, p.attitudes
+        self._proximity = p.proximity
         self._pilot, self._actuator, self._heartbeat = p.pilot, p.actuator, p.heartbeat
         self._idle = IdleWait(p.clock, p.real_time, p.link.fileno() if p.real_time else None, self._take_in, self._prime)
         self._trajectory = TrajectoryRecorder()
@@ -109,6 +124,10 @@ class FlightLoop:
         self._phases_visited = [self._phase.value]
         self._last_link_stats = -math.inf
         self._consecutive_errors = 0
+        self._guard_s = 0.0                            # the proximity guard's time in this tick
+        self._fail_spell: tuple[float, float, int, str] | None = None   # failed ticks: (first, last, count, why)
+        self._fail_land_cmd = None                     # the land-mode command sent for failing ticks
+        self._fail_land_t = -math.inf
         self._closed = False
         self._log_failure_reported = False
         self._pilot_start = p.cfg.flight.start == "pilot"
@@ -146,8 +165,11 @@ class FlightLoop:
         if tm is not None and not self._streams_requested:
             self.link.request_telemetry_streams(TELEMETRY_STREAM_HZ)
             self._streams_requested = True
+        self._guard_s = 0.0
         self._take_depth(tm)
         est = self._estimate(now)
+        proximity = self._check_proximity(now, est)
+        failing = self._failing(now)
         if self._abort_reason is not None:
             self.supervisor.request_abort(self._abort_reason)
         engaged = self._engage_step(now, tm) if self._pilot_start else False
@@ -156,10 +178,17 @@ class FlightLoop:
             mpc_ok=self._pilot.mpc_ok, command_error=self._actuator.pop_command_error(),
             depth_problem=self._depth_guard.problem, frame_shift_enu_m=frame_shift,
             mpc_fail_streak=self._pilot.mpc_streak.ticks, mpc_fail_reason=self._pilot.mpc_streak.last_reason,
-            estimate_ok=est is not None, starved_since_s=self.starvation.starved_since_s, engaged=engaged))
+            estimate_ok=est is not None, starved_since_s=self.starvation.starved_since_s, engaged=engaged,
+            proximity=proximity, tick_failing=failing))
         self._report(out.events)
         if out.phase != self._phase:
             self._enter_phase(out.phase, now)
+        if out.phase == Phase.AVOID and self._proximity.new_cap_spell(now):
+            v = self._proximity.verdict
+            what = {"depth": "an obstacle", "unknown": "a no-data region where the ground should show",
+                    "memory": "an obstacle seen a moment ago"}[v.kind]
+            self._note(now, EventCode.PROXIMITY, f"proximity guard: capping the speed toward {what} "
+                       f"{v.distance_m:.2f} m ahead to {v.limit_m_s:.2f} m/s (commanded {v.speed_m_s:.2f} m/s)")
         if self._pilot_start:
             if out.phase == Phase.STANDBY and self._engage.state is EngageState.ENGAGED:
                 self._engage.silence("the flight ended without the pilot")   # e.g. telemetry lost: wait for a switch
@@ -273,6 +302,28 @@ class FlightLoop:
             self.stats.depth_frames += 1
             self.log.log_depth(frame)
             self._depth_guard.on_frame(frame, self.phase, tm)
+            if self.phase in (Phase.AVOID, Phase.BRAKE) and self._depth_guard.problem is None:
+                g0 = time.perf_counter()
+                origin = self.supervisor.origin_enu_m
+                self._proximity.on_frame(frame, self._estimate_at(frame.stamp_s),
+                                         0.0 if origin is None else float(origin[2]))
+                self._guard_s += time.perf_counter() - g0
+
+    def _check_proximity(self, now: float, est: StateEstimate | None) -> str | None:
+        """The proximity guard's verdict for this tick (avoid: along the commanded velocity; braking: along the
+        velocity); its reason to brake, for the supervisor."""
+        if self.phase not in (Phase.AVOID, Phase.BRAKE):
+            return None
+        g0 = time.perf_counter()
+        verdict = self._proximity.check(now, est, self._pilot.action if self.phase == Phase.AVOID else None)
+        self._guard_s += time.perf_counter() - g0
+        return None if verdict is None else verdict.brake
+
+    def _estimate_at(self, t_s: float) -> StateEstimate | None:
+        try:
+            return self.estimator.state_at(t_s, covariance=False)
+        except EstimatorNotReady:
+            return None
 
     def _depth_stamp(self) -> float | None:
         """Exposure time of the newest depth the policy can fly on (preprocessed by the worker): a camera that
@@ -309,6 +360,7 @@ class FlightLoop:
         if phase == Phase.AVOID:
             self.stats.avoid_tick_ms.append(tick_ms)
             self.stats.avoid_tick_cpu_ms.append(cpu_ms)
+            self.stats.avoid_guard_ms.append(self._guard_s * 1e3)
         self.log.log_loop_timing(now, tick_ms, overruns=self.stats.overruns, cpu_ms=cpu_ms)
         if now - self._last_link_stats >= LINK_STATS_PERIOD_S:
             self._last_link_stats = now
@@ -386,21 +438,88 @@ class FlightLoop:
         return self.result()
 
     def _guarded_tick(self) -> SupervisorOutput | None | bool:
-        """tick(), surviving a bug in it: None after a failed tick, False after MAX_TICK_ERRORS in a row."""
+        """tick(), surviving a bug in it: None after a failed tick, False once failing ticks have handed the
+        vehicle to the autopilot's land mode (or gave up): see _tick_failed."""
         try:
             out = self.tick()
-            self._consecutive_errors = 0
-            return out
-        except Exception as exc:  # a bug in the loop: keep the schedule, count it, give up after many
+        except Exception as exc:  # a bug in the loop: keep the schedule, count it, escalate
             self.stats.tick_errors += 1
             self._consecutive_errors += 1
             log.exception("flight: tick failed")
-            self.log.log_text(self.clock.now(), f"tick failed: {type(exc).__name__}: {exc}", level=_LOG_ERROR)
-            if self._consecutive_errors >= MAX_TICK_ERRORS:
-                log.error("flight: %d consecutive tick failures; stopping (the autopilot's failsafe takes over)",
-                          self._consecutive_errors)
-                return False
+            now = self.clock.now()
+            self.log.log_text(now, f"tick failed: {type(exc).__name__}: {exc}", level=_LOG_ERROR)
+            return self._tick_failed(now, exc)
+        self._consecutive_errors = 0
+        return out
+
+    def _failing(self, now: float) -> str | None:
+        """The supervisor's input: why the loop's ticks are failing (TICK_FAIL_BRAKE failures in the current spell,
+        failures less than TICK_FAIL_GAP_S apart), else None; a spell long enough asks the supervisor to land."""
+        spell = self._fail_spell
+        if spell is None or now - spell[1] > TICK_FAIL_GAP_S:
+            self._fail_spell = None
             return None
+        start, _, count, last = spell
+        if count < TICK_FAIL_BRAKE:
+            return None
+        if now - start >= TICK_FAIL_LAND_S:
+            self.supervisor.request_abort(f"ticks failing for {now - start:.1f} s")
+        return f"{count} ticks failed in {now - start:.2f} s (last: {last})"
+
+    def _tick_failed(self, now: float, exc: Exception) -> bool | None:
+        """One more failed tick in the spell: from TICK_FAIL_BRAKE on, brake on the autopilot's position control;
+        after TICK_FAIL_LAND_S, its land mode (the supervisor cannot step: it may be what fails); stop (False) once
+        that is accepted with every tick failing, or after TICK_FAIL_EXIT_S of failures in a row. Every call to
+        the link is guarded: the link may be what fails."""
+        what = f"{type(exc).__name__}: {exc}"
+        spell = self._fail_spell
+        if spell is None or now - spell[1] > TICK_FAIL_GAP_S:
+            spell = (now, now, 0, what)
+        start, count = spell[0], spell[2] + 1
+        self._fail_spell = (start, now, count, what)
+        if self._phase not in COMMANDING and self._phase != Phase.LAND:     # on the ground nothing flies
+            return False if self._consecutive_errors * self.period_s >= TICK_FAIL_EXIT_S else None
+        if count == TICK_FAIL_BRAKE:
+            self._safe_note(now, EventCode.TICK_FAILED, f"{count} ticks failed in {now - start:.2f} s (last: "
+                            f"{what}); braking on the autopilot's position control")
+        if count >= TICK_FAIL_BRAKE and now - start < TICK_FAIL_LAND_S:
+            self._guarded(lambda: self.link.send_position_target(vel_enu_m_s=np.zeros(3)))
+            return None
+        if now - start < TICK_FAIL_LAND_S or self._consecutive_errors < TICK_FAIL_BRAKE:
+            return None          # (ticks in between still run: the supervisor lands, _failing asks it to)
+        cmd = self._fail_land_cmd
+        if cmd is None or (cmd.done and not cmd.accepted and now - self._fail_land_t >= TICK_FAIL_LAND_RETRY_S):
+            if cmd is None:
+                self._safe_note(now, EventCode.TICK_FAILED, f"ticks failing for {now - start:.1f} s ({count} "
+                                "failed); switching the autopilot to its land mode")
+            self._fail_land_t = now
+            self._fail_land_cmd = self._guarded(self._send_land_mode) or cmd
+        else:
+            self._guarded(self.link.poll)        # keeps the heartbeat and the command's retries going
+        stuck = self._consecutive_errors * self.period_s
+        if (cmd is not None and cmd.accepted and stuck >= TICK_FAIL_LAND_S) or stuck >= TICK_FAIL_EXIT_S:
+            log.error("flight: ticks failing for %.1f s; stopped (%s)", now - start,
+                      "the autopilot lands" if cmd is not None and cmd.accepted else "the autopilot's failsafe acts")
+            return False
+        return None
+
+    def _send_land_mode(self):
+        from mavrl_deploy.mavlink.wire import mavlink
+
+        dialect = self.link.dialect
+        return self.link.send_command(mavlink.MAV_CMD_DO_SET_MODE, dialect.mode_params(dialect.land_mode),
+                                      f"MAV_CMD_DO_SET_MODE({dialect.land_mode})")
+
+    @staticmethod
+    def _guarded(fn):
+        try:
+            return fn()
+        except Exception as exc:  # the part that fails the tick may fail here too: the next call tries again
+            log.warning("flight: failsafe call failed: %s", exc)
+            return None
+
+    def _safe_note(self, now: float, code: EventCode, reason: str) -> None:
+        self._guarded(lambda: self._note(now, code, reason))
 
     def _policy_due(self, tick_s: float) -> bool:
         """The tick at tick_s will step the policy (the avoid phase flies it, at its period)."""

@@ -4,7 +4,8 @@ A policy step takes the newest frame the depth worker prepared (preprocessed, re
 policy.gravity_align, and encoded as it arrived when the policy has a `frame_encoder`: the VAE at 30 frames a
 second on the worker's thread, so the step runs only the LSTM and the actor, `step_encoded`; the same graphs,
 so the same numbers as `step`) and x_t (paper Eq. 4) from the estimated state AT THE IMAGE'S EXPOSURE TIME.
-Every tick the MPC turns the latest action (speed-limited, guards.speed_limited_action) into body rates +
+Every tick the MPC turns the latest action (speed-limited, guards.speed_limited_action, and capped toward an
+obstacle by the proximity guard, guards.ProximityWatch) into body rates +
 thrust from the state predicted to the command time, sent as SET_ATTITUDE_TARGET: by default as an attitude
 target (`attitude_target.py`: the rates integrated over the autopilot's attitude loop time constant,
 tilt-limited), so that the setpoint the autopilot keeps flying for COM_OF_LOSS_T after the link dies is a
@@ -24,7 +25,7 @@ from mavrl_deploy import frames
 from mavrl_deploy.attitude_target import attitude_lead_s, attitude_target_enu_flu
 from mavrl_deploy.config import DroneConfig
 from mavrl_deploy.estimator import Estimator, EstimatorNotReady
-from mavrl_deploy.flight.guards import DepthGuard, MpcFailureStreak, speed_limited_action
+from mavrl_deploy.flight.guards import DepthGuard, MpcFailureStreak, ProximityWatch, speed_limited_action
 from mavrl_deploy.flight.ports import FlightLog, Link, Mpc, Policy
 from mavrl_deploy.flight.schedule import PolicySchedule
 from mavrl_deploy.flight.stats import LoopCounters
@@ -45,7 +46,7 @@ CLIMB_RATE_LIMIT_M_S = 1.0
 class Pilot:
     def __init__(self, cfg: DroneConfig, link: Link, policy: Policy, mpc: Mpc, flight_log: FlightLog,
                  estimator: Estimator, depth: DepthWorker, depth_guard: DepthGuard, counters: LoopCounters,
-                 period_s: float) -> None:
+                 period_s: float, proximity: ProximityWatch | None = None) -> None:
         self.cfg = cfg
         self.link = link
         self.policy = policy
@@ -54,6 +55,7 @@ class Pilot:
         self.estimator = estimator
         self.depth = depth
         self.depth_guard = depth_guard
+        self.proximity = proximity
         self.counters = counters
         self.schedule = PolicySchedule(cfg.flight.policy_period_s)
         self.mpc_streak = MpcFailureStreak()
@@ -135,7 +137,10 @@ class Pilot:
         state = MpcState(est.pos_enu_m, est.vel_enu_m_s, est.q_enu_flu,
                          rates_flu_rad_s=None if tm is None else tm.rates_flu_rad_s)
         t0 = time.perf_counter()
-        res = self.mpc.solve(state, speed_limited_action(self.action, est, self.cfg.flight.max_speed_m_s), now)
+        action = speed_limited_action(self.action, est, self.cfg.flight.max_speed_m_s)
+        if self.proximity is not None:      # the proximity guard's cap toward an obstacle (guards.ProximityWatch)
+            action = self.proximity.limited(action, est)
+        res = self.mpc.solve(state, action, now)
         cmd = RateThrustCommand(res.command.rates_frd_rad_s, res.command.thrust_norm, now)
         self.mpc_ok = bool(np.all(np.isfinite(cmd.rates_frd_rad_s)) and math.isfinite(cmd.thrust_norm))
         dialect = self.link.dialect

@@ -2,8 +2,8 @@
 
 The loop owns one thread and ticks at flight.setpoint_rate_hz (100 Hz); each port is called from that thread
 only, except where a contract says otherwise. A port never raises into the tick for bad data from outside
-(a failsafe reacts instead); an exception it does raise is a bug, which `run()` counts and survives (and stops
-after MAX_TICK_ERRORS in a row, handing the vehicle to the autopilot's failsafe). The real implementations:
+(a failsafe reacts instead); an exception it does raise is a bug, which `run()` counts and survives (and, ticks
+failing in a row, brakes on the autopilot's position control, then asks for its land mode: loop.py). The real implementations:
 `mavlink.link.MavlinkLink`, `policy.OnnxPolicy` (and `benchmark.reactive.ReactivePolicy`), `mpc.AccelMpc`,
 `flightlog.FlightLogWriter`, `systemd_notify.SystemdNotifier`; the clocks of `clock.py` and `dryrun.LockstepClock`;
 the depth sources of `sensors/`.

@@ -12,7 +12,7 @@ from mavrl_deploy.config import DroneConfig
 from mavrl_deploy.depth import camera_pose
 from mavrl_deploy.estimator import Estimator
 from mavrl_deploy.flight.actuate import Actuator
-from mavrl_deploy.flight.guards import DepthGuard, StarvationMonitor
+from mavrl_deploy.flight.guards import DepthGuard, ProximityWatch, StarvationMonitor
 from mavrl_deploy.flight.loop import FlightLoop, LoopParts
 from mavrl_deploy.flight.pilot import Pilot
 from mavrl_deploy.flight.ports import Clock, DepthSource, FlightLog, Link, Mpc, Notifier, Policy
@@ -54,14 +54,15 @@ def build_stack(cfg: DroneConfig, *, link: Link, depth_source: DepthSource, poli
     counters = LoopCounters()
     estimator = Estimator(cfg.estimator)
     depth_guard = DepthGuard(cfg)
-    pilot = Pilot(cfg, link, policy, mpc, log, estimator, depth, depth_guard, counters, period_s)
+    proximity = ProximityWatch(cfg)
+    pilot = Pilot(cfg, link, policy, mpc, log, estimator, depth, depth_guard, counters, period_s, proximity)
     return FlightLoop(LoopParts(
         cfg=cfg, link=link, depth=depth, policy=policy, log=log, clock=clock, real_time=real_time, goal_enu_m=goal,
         supervisor=Supervisor(cfg.safety, cfg.flight, None if goal_enu_m is None else goal, start_t_s=clock.now(),
                               auto_start=auto_start),
         estimator=estimator, counters=counters, gate=gate, depth_guard=depth_guard, pilot=pilot,
         actuator=Actuator(cfg, link, log, pilot, counters), starvation=StarvationMonitor(cfg.flight),
-        heartbeat=ServiceHeartbeat(notifier), attitudes=attitudes))
+        heartbeat=ServiceHeartbeat(notifier), attitudes=attitudes, proximity=proximity))
 
 
 def _camera_rotation(cfg: DroneConfig, attitudes: AttitudeHistory):

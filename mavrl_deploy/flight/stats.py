@@ -80,6 +80,8 @@ class LoopCounters:
     mpc_ms: collections.deque = field(default_factory=_samples)
     # the tick's own CPU time (thread_time): wall minus this is time the OS gave to other threads and processes
     avoid_tick_cpu_ms: collections.deque = field(default_factory=_samples)
+    # the proximity guard's share of each avoid tick (its frame and its check), paired with avoid_tick_ms
+    avoid_guard_ms: collections.deque = field(default_factory=_samples)
     # telemetry taken in between ticks (realtime.IdleWait), per burst
     ingest_ms: collections.deque = field(default_factory=_samples)
     primes: int = 0
