@@ -120,6 +120,15 @@ def test_tiny_imitation_run_seeds_encoders_dagger_then_ppo_from_its_actor(tmp_pa
     assert len(rows) == 1 + 2  # header + two rounds
     log = (run / "train.log").read_text()
     assert "actor warm-started" in log
+    # Publishing the imitation checkpoint takes its own curves, not stage 5's (which describe another actor).
+    from mavrl_deploy.learning.pipeline import publish
+
+    dest = tmp_path / "model" / "torch"
+    written = {p.name for p in publish(run, dest, src=run / "stage5a_imitation" / "ckpt", eval_dir=tmp_path / "none")}
+    assert "curves_stage5a_imitation.png" in written and "curves_stage5_ppo.png" not in written
+    assert "stage5a_imitation/ckpt" in (dest / "config.json").read_text()
+    written = {p.name for p in publish(run, tmp_path / "model2" / "torch", eval_dir=tmp_path / "none")}
+    assert "curves_stage5_ppo.png" in written
     # The encoders cannot be seeded into an existing run.
     assert main(["train", "all", "--preset", "tiny-imitation", "--run-dir", str(run), "--encoders-from", str(src),
                  "--resume", "--no-eval"]) == 1

@@ -181,7 +181,8 @@ def run_imitation(run_dir: Path, cfg: TrainConfig, resume: bool = True) -> dict[
                    **stats}
             append_csv(stage_dir / "progress.csv", row)
             save_checkpoint(stage_dir / "ckpt", vae, memory, actor,
-                            {"training": {"stage": "imitation", "round": r, "config": to_dict(cfg)}})
+                            {"training": {"stage": "imitation", "round": r, "imitation_steps": (r + 1) * ic.steps_per_round,
+                                          "config": to_dict(cfg), "env": to_dict(env_cfg)}})
             write_json(stage_dir / "state.json", {"rounds_done": r + 1, "rounds": ic.rounds})
             LOG.info("imitation round %d/%d: beta %.2f, student success %.2f (%d episodes, %.2f m/s), expert %.2f (%d), "
                      "%d samples, loss %.4f, %.0f s", r + 1, ic.rounds, beta, stats["student_success"],

@@ -49,6 +49,13 @@ def _eval_section(checkpoint_dir: Path) -> list[str]:
     return lines + ["No evaluation table in the checkpoint folder: this model's success rates were not measured.", ""]
 
 
+def _actor_origin(training: object) -> str:
+    """How the actor was trained, from the checkpoint's training record."""
+    if isinstance(training, dict) and training.get("stage") == "imitation":
+        return "actor (trained by imitation of a privileged map-aware expert, DAgger: `docs/training.md`)"
+    return "PPO actor"
+
+
 def write_model_card(path: Path, manifest: Manifest, checkpoint_dir: Path) -> None:
     """MODEL_CARD.md from the checkpoint's config, its evaluation table (if any) and the export's parity."""
     cfg = manifest.training_config
@@ -62,7 +69,7 @@ def write_model_card(path: Path, manifest: Manifest, checkpoint_dir: Path) -> No
     lines += [
         "MAVRL obstacle avoidance (paper §III): a VAE encodes each 256x256 depth image to 64 numbers, a single-layer "
         f"LSTM ({manifest.memory.hidden_dim} hidden) turns the sequence and the state x_t into the memory latent z_t, "
-        "and a deterministic PPO actor maps [z_t, x_t] to a heading-frame acceleration and yaw rate.",
+        f"and a deterministic {_actor_origin(training)} maps [z_t, x_t] to a heading-frame acceleration and yaw rate.",
         "",
         "## What it was trained on",
         "",

@@ -155,12 +155,17 @@ def publish(run_dir: Path, dest: Path = DEFAULT_PUBLISH_DIR, src: Path | None = 
     cfg.setdefault("training", {})["published_from"] = published_from(run_dir, src)
     save_checkpoint(dest, vae, memory, actor, cfg)
     written = [dest / name for name in CHECKPOINT_FILES]
-    extras = {run_dir / "stage5_ppo" / "curves.png": "curves_stage5_ppo.png",
+    # A stage's curves come along only when they describe the published actor: stage 5's for its checkpoint,
+    # stage 5a's for the imitation one (and for a stage-5 actor warm-started from it).
+    stage5 = src.resolve() == (run_dir / "stage5_ppo" / "ckpt").resolve()
+    extras = {run_dir / "stage5a_imitation" / "curves.png": "curves_stage5a_imitation.png",
               run_dir / "stage1_ppo_free" / "curves.png": "curves_stage1_ppo_free.png",
               run_dir / "stage3_vae" / "curves.png": "curves_stage3_vae.png",
               run_dir / "stage4_memory" / "curves.png": "curves_stage4_memory.png",
               run_dir / "stage4_memory" / "table2.md": "lstm_table2.md",
               eval_dir / "eval.md": "eval.md", eval_dir / "eval.json": "eval.json"}
+    if stage5:
+        extras[run_dir / "stage5_ppo" / "curves.png"] = "curves_stage5_ppo.png"
     for s, name in extras.items():
         if s.is_file():
             shutil.copy2(s, dest.parent / name)
