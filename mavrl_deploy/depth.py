@@ -281,7 +281,7 @@ def preprocess_depth(depth_mm: np.ndarray, intrinsics: CameraIntrinsics, depth_s
 
 # Columns: the optical frame's axes (x right, y down, z forward) in the camera link frame (x forward,
 # y left, z up; REP-103 camera_link).
-_R_LINK_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+R_LINK_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
 def camera_pose(pos_enu_m: np.ndarray, q_enu_flu: np.ndarray, position_body_m, rpy_body_deg) -> tuple[np.ndarray, np.ndarray]:
@@ -295,7 +295,7 @@ def camera_pose(pos_enu_m: np.ndarray, q_enu_flu: np.ndarray, position_body_m, r
     roll, pitch, yaw = (math.radians(a) for a in rpy_body_deg)
     r_flu_link = quat_to_matrix(quat_from_euler_zyx(roll, pitch, yaw))
     cam_pos = np.asarray(pos_enu_m, dtype=float) + r_enu_flu @ np.asarray(position_body_m, dtype=float)
-    return cam_pos, matrix_to_quat(r_enu_flu @ r_flu_link @ _R_LINK_OPTICAL)
+    return cam_pos, matrix_to_quat(r_enu_flu @ r_flu_link @ R_LINK_OPTICAL)
 
 
 def ground_in_range(pos_enu_m, q_enu_flu, cam) -> bool:
@@ -328,7 +328,7 @@ def _ground_rays_flu(width_px: int, height_px: int, cx_px: float, cy_px: float, 
     uu, vv = np.meshgrid(u, v)
     rays_cam = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])      # optical frame, unit depth
     roll, pitch, yaw = (math.radians(a) for a in rpy_body_deg)
-    rays = quat_to_matrix(quat_from_euler_zyx(roll, pitch, yaw)) @ _R_LINK_OPTICAL @ rays_cam
+    rays = quat_to_matrix(quat_from_euler_zyx(roll, pitch, yaw)) @ R_LINK_OPTICAL @ rays_cam
     rays.setflags(write=False)
     return rays
 

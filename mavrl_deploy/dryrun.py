@@ -212,7 +212,9 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
     """
     from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
+    from mavrl_deploy.report.metadata import flight_metadata
     from mavrl_deploy.sensors.sim import LockstepDepthSource
+    from mavrl_deploy.viz.channels import attach_foxglove_channels
     from sim_bridge.lockstep import LockstepSim
 
     port = free_udp_port()
@@ -226,7 +228,9 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
         link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{port}"), clock)
         depth = LockstepDepthSource(sim) if depth_source_factory is None else depth_source_factory(sim)
         writer = FlightLogWriter(log_path, clock, cfg.logging, metadata={"kind": log_kind, "config": cfg.name,
-                                                                          **_model_metadata(policy)})
+                                                                          **_model_metadata(policy),
+                                                                          **flight_metadata(cfg, policy, goal_enu_m, world)})
+        attach_foxglove_channels(writer, cfg, goal_enu_m, world)
         flown = (dataclasses.replace(cfg, flight=dataclasses.replace(cfg.flight, start="pilot")) if pilot_start
                  else auto_start_config(cfg))
         loop = build_stack(flown, link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer,
@@ -279,7 +283,9 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
     """
     from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
+    from mavrl_deploy.report.metadata import flight_metadata
     from mavrl_deploy.sensors.sim import SimCameraSource, telemetry_boot_offset
+    from mavrl_deploy.viz.channels import attach_foxglove_channels
 
     goal = np.asarray(world.goal_enu_m if goal_enu_m is None else goal_enu_m, dtype=float)
     if policy is None or mpc is None:
@@ -314,7 +320,9 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
         writer = FlightLogWriter(log_path, clock, cfg.logging,
                                  metadata={"kind": "dry-run", "config": cfg.name, "world_seed": str(world.seed),
                                            "goal_enu_m": json.dumps(goal.tolist()),
-                                           **_model_metadata(policy)})
+                                           **_model_metadata(policy),
+                                           **flight_metadata(cfg, policy, goal, world)})
+        attach_foxglove_channels(writer, cfg, goal, world)
         loop = build_stack(auto_start_config(cfg), link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer,
                            clock=clock, goal_enu_m=goal, notifier=notifier)
         previous = signal.getsignal(signal.SIGTERM) if _main_thread() else None

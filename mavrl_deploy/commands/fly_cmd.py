@@ -86,7 +86,9 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.mpc.controller import AccelMpc
     from mavrl_deploy.policy import OnnxPolicy
     from mavrl_deploy.records import Phase
+    from mavrl_deploy.report.metadata import flight_metadata
     from mavrl_deploy.systemd_notify import SystemdNotifier
+    from mavrl_deploy.viz.channels import attach_foxglove_channels
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = load_drone_config(args.config)
@@ -127,12 +129,14 @@ def _run(args: argparse.Namespace) -> int:
                                  metadata={"kind": "flight", "config": str(Path(args.config).resolve()), "name": cfg.name,
                                            "goal_enu_m": " ".join(str(g) for g in args.goal or ()),
                                            "start": cfg.flight.start,
-                                           **model_metadata(policy.model_dir)})
+                                           **model_metadata(policy.model_dir),
+                                           **flight_metadata(cfg, policy, args.goal)})
     except FlightLogError as exc:
         depth.close()
         link.close()
         print(f"mavrl fly: {exc}", file=sys.stderr)
         return 1
+    attach_foxglove_channels(writer, cfg, args.goal)
     loop = build_stack(cfg, link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer, clock=clock,
                        goal_enu_m=args.goal, notifier=notifier)
     signals = {"n": 0}

@@ -16,8 +16,8 @@ Topics (Foxglove schemas where one exists, ours otherwise):
 | /depth/calibration   | foxglove.CameraCalibration | intrinsics, logged when they change                  |
 | /depth/input         | foxglove.RawImage mono8  | the network input (256x256 u8)                         |
 | /reconstruction      | foxglove.RawImage mono8  | decoder reconstructions tiled side by side, recon_rate_hz |
-| /pose                | foxglove.PoseInFrame     | estimator pose, frame "enu"                            |
-| /pose/telemetry      | foxglove.PoseInFrame     | autopilot pose, frame "enu"                            |
+| /pose                | foxglove.PoseInFrame     | estimator pose, frame "world" (ENU)                    |
+| /pose/telemetry      | foxglove.PoseInFrame     | autopilot pose, frame "world" (ENU)                    |
 | /telemetry           | mavrl.Telemetry          | every field of mavlink.telemetry.Telemetry             |
 | /state               | mavrl.State              | estimator.StateEstimate                                |
 | /x_t                 | mavrl.Observation        | the policy's 7-number state (paper Eq. 4)              |
@@ -32,6 +32,11 @@ Topics (Foxglove schemas where one exists, ours otherwise):
 Files: `format` (file constants, errors), `schemas` (topics and their JSON schemas), `encoding`
 (records -> JSON payloads), `writer` (the writer thread), `recovery` (record scanning that resumes after
 damage), `reader`.
+
+Other modules add channels of their own (`register_encoded_topic`, e.g. protobuf), records derived from a
+logged one (`add_tap`: mavrl_deploy/viz/ adds /tf and /scene that way) and sinks that see every message as
+written (`add_sink`: the live view). The reader's `messages()` decodes the JSON channels and leaves the others
+to `encoded_messages()`.
 
 Timestamps: MCAP log_time = the flight clock when the record was logged (nanoseconds); publish_time
 = the record's own stamp (exposure, measurement). File order is log-time order.

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from mavrl_deploy.flightlog.format import B64_SLICE_BYTES
-from mavrl_deploy.flightlog.schemas import DEPTH_FRAME_ID
+from mavrl_deploy.flightlog.schemas import DEPTH_FRAME_ID, POSE_FRAME_ID
 from mavrl_deploy.records import CameraIntrinsics
 
 
@@ -68,7 +68,7 @@ def tile_images(images_u8) -> np.ndarray:
 
 def pose(stamp_s: float, pos, q_wxyz) -> dict:
     p, q = np.asarray(pos, dtype=float), np.asarray(q_wxyz, dtype=float)
-    return {"timestamp": stamp(stamp_s), "frame_id": "enu",
+    return {"timestamp": stamp(stamp_s), "frame_id": POSE_FRAME_ID,
             "pose": {"position": {"x": num(p[0]), "y": num(p[1]), "z": num(p[2])},
                      "orientation": {"x": num(q[1]), "y": num(q[2]), "z": num(q[3]), "w": num(q[0])}}}
 

@@ -124,13 +124,13 @@ class FlightLogReader:
 
         wanted = None if topics is None else set(topics)
         schemas: dict[int, str] = {}
-        channels: dict[int, tuple[str, str]] = {}
+        channels: dict[int, tuple[str, str, str]] = {}
         unknown_reported: set[int] = set()
         for pos, record in self._records():
             if isinstance(record, Schema):
                 schemas[record.id] = record.name
             elif isinstance(record, Channel):
-                channels[record.id] = (record.topic, schemas.get(record.schema_id, ""))
+                channels[record.id] = (record.topic, schemas.get(record.schema_id, ""), record.message_encoding)
             elif isinstance(record, Message):
                 ch = channels.get(record.channel_id)
                 if ch is None:
@@ -148,7 +148,9 @@ class FlightLogReader:
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[LogMessage]:
         """Decoded messages in file (= log time) order, optionally only `topics`."""
-        for pos, (topic, schema), msg in self._raw_messages(topics):
+        for pos, (topic, schema, encoding), msg in self._raw_messages(topics):
+            if encoding != "json":       # the protobuf /tf and /scene: encoded_messages()
+                continue
             try:
                 payload = json.loads(msg.data)
                 if not isinstance(payload, dict):
@@ -157,6 +159,11 @@ class FlightLogReader:
                 self.problems.append(LogProblem(pos, "corrupt", f"a {topic} message is not a JSON object: {exc}"))
                 continue
             yield LogMessage(topic, msg.log_time * 1e-9, msg.publish_time * 1e-9, schema, payload)
+
+    def encoded_messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, str, str, float, bytes]]:
+        """(topic, schema name, message encoding, log_time_s, data) of every message, undecoded."""
+        for _pos, (topic, schema, encoding), msg in self._raw_messages(topics):
+            yield topic, schema, encoding, msg.log_time * 1e-9, bytes(msg.data)
 
     def depth_frames(self) -> Iterator[DepthFrame]:
         """Sensor depth frames (uint16 mm + exposure stamp + seq + intrinsics), in time order."""

@@ -75,3 +75,4 @@ TOPICS: dict[str, str] = {
     "/loop_timing": "mavrl.LoopTiming", "/mavlink/stats": "mavrl.LinkStats",
 }
 DEPTH_FRAME_ID = "camera_depth_optical"
+POSE_FRAME_ID = "world"             # the root of the /tf tree (world ENU)

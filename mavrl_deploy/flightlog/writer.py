@@ -63,6 +63,40 @@ class LogStats:
 _STOP = object()
 
 
+@dataclass(frozen=True)
+class ChannelSpec:
+    """A channel as the log registers it: what a sink (the live view) needs to advertise the same channel."""
+
+    topic: str
+    schema_name: str
+    schema_encoding: str       # "jsonschema", "protobuf"
+    schema_data: bytes
+    message_encoding: str      # "json", "protobuf"
+
+
+@dataclass
+class _Tap:
+    topic: str
+    encode: Callable[[Any], Any]
+    min_period_s: float
+    nbytes: int
+    last_stamp_s: float = -math.inf
+
+    def due(self, stamp_s: float) -> bool:
+        if self.min_period_s > 0.0:
+            if math.isfinite(stamp_s) and stamp_s - self.last_stamp_s < self.min_period_s:
+                return False
+            self.last_stamp_s = stamp_s
+        return True
+
+
+def _call_sink(method, *args) -> None:
+    try:
+        method(*args)
+    except Exception:  # a failing sink (the live view) never stops the log
+        pass
+
+
 def _never_raises(method):
     """A logging call must never raise into the flight loop: a bad record is refused and counted."""
     def wrapper(self, *args, **kwargs):
@@ -101,6 +135,9 @@ class FlightLogWriter:
         self._counts = {"queued": 0, "written": 0, "dropped": 0, "lost": 0, "encode_errors": 0, "flushes": 0}
         self._closed = False
         self._channels: dict[str, int] = {}
+        self._channel_specs: dict[str, ChannelSpec] = {}
+        self._taps: dict[str, list[_Tap]] = {}
+        self._sinks: list = []
         self._last_depth_stamp = -math.inf
         self._last_recon_stamp = -math.inf
         self._last_intrinsics: CameraIntrinsics | None = None
@@ -117,6 +154,8 @@ class FlightLogWriter:
             self._schema_ids = schema_ids
             for topic, schema in TOPICS.items():
                 self._channels[topic] = self._mcap.register_channel(topic, "json", schema_ids[schema])
+                self._channel_specs[topic] = ChannelSpec(topic, schema, "jsonschema", json.dumps(SCHEMAS[schema]).encode(),
+                                                         "json")
         except OSError as exc:      # the header is buffered; a full disk shows at the first flush instead
             self._fail(f"{self.path}: {exc.strerror or exc}; logging stopped")
         self._next_flush = time.monotonic() + self.cfg.flush_period_s
@@ -152,11 +191,48 @@ class FlightLogWriter:
     @_never_raises
     def register_topic(self, topic: str, schema_name: str, schema: dict | None = None) -> None:
         """Add a topic (with a new JSON schema, or an existing schema name) before logging to it."""
+        data = json.dumps(schema or SCHEMAS.get(schema_name) or {"title": schema_name, "type": "object"}).encode()
+        self.register_encoded_topic(topic, schema_name, "jsonschema", data, "json")
+
+    @_never_raises
+    def register_encoded_topic(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                               message_encoding: str) -> None:
+        """Add a topic of any MCAP encoding (e.g. "protobuf" with its FileDescriptorSet); messages for it are bytes
+        that `write_encoded`'s encode function makes."""
+        spec = ChannelSpec(topic, schema_name, schema_encoding, bytes(schema_data), message_encoding)
+
         def do() -> None:
             if schema_name not in self._schema_ids:
-                self._schema_ids[schema_name] = self._mcap.register_schema(
-                    schema_name, "jsonschema", json.dumps(schema or {"title": schema_name, "type": "object"}).encode())
-            self._channels[topic] = self._mcap.register_channel(topic, "json", self._schema_ids[schema_name])
+                self._schema_ids[schema_name] = self._mcap.register_schema(schema_name, schema_encoding, spec.schema_data)
+            self._channels[topic] = self._mcap.register_channel(topic, message_encoding, self._schema_ids[schema_name])
+            self._channel_specs[topic] = spec
+            for sink in self._sinks:
+                _call_sink(sink.add_channel, spec)
+        self._put(None, math.nan, lambda _: do(), None, 0)
+
+    @_never_raises
+    def write_encoded(self, topic: str, encode: Callable[[Any], bytes], obj: Any, stamp_s: float = math.nan,
+                      nbytes: int = 512) -> bool:
+        """Log `encode(obj)` (bytes, run on the writer thread) on a topic of register_encoded_topic."""
+        return self._put(topic, stamp_s, encode, obj, nbytes)
+
+    @_never_raises
+    def add_tap(self, source_topic: str, topic: str, encode: Callable[[Any], bytes | dict | None],
+                min_period_s: float = 0.0, nbytes: int = 512) -> None:
+        """Whenever a record is queued on source_topic, queue the same record on `topic` too, encoded by `encode`
+        on the writer thread (bytes, or a JSON dict; None = nothing this time), at most every min_period_s of
+        the records' stamps. Call before the flight; the flight loop's cost is one more queue put."""
+        with self._lock:
+            self._taps.setdefault(source_topic, []).append(_Tap(topic, encode, float(min_period_s), int(nbytes)))
+
+    @_never_raises
+    def add_sink(self, sink) -> None:
+        """`sink.add_channel(ChannelSpec)` for every topic, then `sink.offer(topic, log_time_ns, data)` for every
+        message as it is written, on the writer thread (a sink must not block: the live view queues and drops)."""
+        def do() -> None:
+            self._sinks.append(sink)
+            for spec in self._channel_specs.values():
+                _call_sink(sink.add_channel, spec)
         self._put(None, math.nan, lambda _: do(), None, 0)
 
     @_never_raises
@@ -316,6 +392,10 @@ class FlightLogWriter:
     # -- internals ---------------------------------------------------------------------------------
 
     def _put(self, topic: str | None, stamp_s: float, encode: Callable[[Any], Any], obj: Any, nbytes: int) -> bool:
+        if topic in self._taps:
+            for tap in self._taps[topic]:
+                if tap.due(stamp_s):
+                    self._put(tap.topic, stamp_s, tap.encode, obj, tap.nbytes)
         try:
             with self._lock:
                 if self._closed or (self._queued_bytes + nbytes > self._limit_bytes and topic is not None):
@@ -381,7 +461,9 @@ class FlightLogWriter:
                 self._counts["encode_errors"] += 1
             return
         try:
-            out = encode(obj)      # a dict, or JSON bytes already (images: see raw_image)
+            out = encode(obj)      # a dict, or bytes already (images: see raw_image; protobuf topics)
+            if out is None:        # a tap with nothing to say this time
+                return
             data = out if isinstance(out, bytes) else json.dumps(out, separators=(",", ":"), allow_nan=False).encode()
         except Exception:  # a malformed record is dropped, logging goes on
             self._counts["encode_errors"] += 1
@@ -396,6 +478,8 @@ class FlightLogWriter:
         except OSError as exc:
             self._counts["lost"] += 1
             self._fail(f"{self.path}: {exc.strerror or exc}; logging stopped")
+        for sink in self._sinks:
+            _call_sink(sink.offer, topic, t_log, data)
 
     def _maybe_flush(self) -> None:
         if self._failure is not None or time.monotonic() < self._next_flush:
