@@ -38,6 +38,7 @@ from mavrl_deploy.flight.stack import build_stack
 from mavrl_deploy.flight.stats import FlightResult
 from mavrl_deploy.model_location import model_metadata
 from mavrl_deploy.records import EventCode
+from mavrl_deploy.report.page import report_after_flight
 from sim_bridge.autopilots import sim_kind_for
 
 # The sim process needs a few seconds to import, build its camera child and compile (cached) the ray caster.
@@ -274,12 +275,12 @@ def auto_start_config(cfg: DroneConfig) -> DroneConfig:
 
 def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, model_dir: str | Path | None = None,
             max_flight_s: float | None = None, print_fn=print, policy=None, mpc=None,
-            notifier=None) -> DryRunOutput:
+            notifier=None, report: bool = True) -> DryRunOutput:
     """Start `mavrl sim` as its own process, fly the flight loop against it over UDP, summarise and plot.
 
     goal_enu_m defaults to the world's goal; model_dir to cfg.policy.model_dir. `policy`/`mpc` may be passed
     in already loaded (benchmarks fly many maps with one). Writes flight.mcap, summary.json, trajectory.png,
-    sim.log, sim.pid and world.json to out_dir.
+    sim.log, sim.pid and world.json to out_dir, and (report=True) the after-flight report flight.html.
     """
     from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
@@ -347,6 +348,8 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
     for line in summary.lines():
         print_fn(line)
     print_fn(f"log {log_path}, plot {plot_path}, summary {summary_path}")
+    if report:
+        report_after_flight(log_path, print_fn)
     if EventCode.LOOP_STARVED in result.event_codes():
         print_fn("this machine could not run the loop in real time beside the sim (loop_starved above): "
                  "`mavrl dry-run --lockstep` flies the same loop with the sim stepping while the loop waits")
@@ -361,10 +364,10 @@ def lockstep_config(cfg: DroneConfig) -> DroneConfig:
 
 def dry_run_lockstep(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, model_dir: str | Path | None = None,
                      max_flight_s: float | None = None, print_fn=print, policy=None, mpc=None,
-                     title: str = "lockstep dry run") -> DryRunOutput:
+                     title: str = "lockstep dry run", report: bool = True) -> DryRunOutput:
     """`dry_run` against the in-process lockstep sim (`fly_lockstep`: the same loop, MAVLink over UDP, camera,
     MPC and supervisor, the sim stepping while the loop sleeps): deterministic, and it flies on a machine too
-    busy for real time. Writes flight.mcap, summary.json, trajectory.png and world.json to out_dir.
+    busy for real time. Writes flight.mcap, summary.json, trajectory.png, world.json and flight.html to out_dir.
     `policy`/`mpc` passed in must come from lockstep_config(cfg)."""
     goal = np.asarray(world.goal_enu_m if goal_enu_m is None else goal_enu_m, dtype=float)
     cfg = lockstep_config(cfg)
@@ -384,6 +387,8 @@ def dry_run_lockstep(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m
     for line in summary.lines():
         print_fn(line)
     print_fn(f"log {f.log_path}, plot {plot_path}, summary {summary_path}")
+    if report:
+        report_after_flight(f.log_path, print_fn)
     return DryRunOutput(summary, f.result, f.log_path, plot_path, summary_path, None)
 
 

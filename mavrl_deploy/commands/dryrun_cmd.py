@@ -12,7 +12,8 @@ Start the simulated drone (`mavrl sim`) as its own process, fly the flight daemo
 MAVLink/UDP and the camera socket (exactly as `mavrl fly` flies hardware), from take-off to the goal to
 landing. Prints the outcome, mission time, path length, mean and max speed, loop timing p50/p99 and MPC
 fallbacks, and writes OUT/flight.mcap (open it in Foxglove or with `mavrl log info`), OUT/trajectory.png
-(the path over the obstacle map coloured by speed, as the paper's Fig. 4b), OUT/summary.json, OUT/sim.log.
+(the path over the obstacle map coloured by speed, as the paper's Fig. 4b), OUT/summary.json, OUT/sim.log, and
+the after-flight report OUT/flight.html (`mavrl log report`: open it in any browser).
 --lockstep runs the sim in this process instead, stepped while the loop waits: for machines too busy to keep
 real time (the starvation failsafe lands a real-time dry run there). Exit status 0 = arrived and landed, 1 = anything else.
 """

@@ -24,6 +24,7 @@ frame), hover, land. Every failsafe of mavrl_deploy/safety.py applies. The camer
 "d435i" = the RealSense (mavrl_deploy/sensors/realsense.py), "sim" = the `mavrl sim` camera socket (--camera).
 
 Under systemd (Type=notify) it sends READY=1, WATCHDOG=1 from the control loop and STATUS lines.
+After the flight (log closed) it writes the report beside the log (`mavrl log report`: LOG.html).
 SIGTERM or Ctrl-C: land if flying (give up if still on the ground), close the log, exit; a second Ctrl-C
 stops commanding at once (the autopilot's offboard-loss failsafe takes over). Exit status 0 = landed
 and disarmed (start = "pilot": stopped by the signal while waiting), 1 = the mission ended otherwise
@@ -87,6 +88,7 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.policy import OnnxPolicy
     from mavrl_deploy.records import Phase
     from mavrl_deploy.report.metadata import flight_metadata
+    from mavrl_deploy.report.page import report_after_flight
     from mavrl_deploy.systemd_notify import SystemdNotifier
     from mavrl_deploy.viz.channels import attach_foxglove_channels
 
@@ -161,6 +163,7 @@ def _run(args: argparse.Namespace) -> int:
         for s, h in previous.items():
             signal.signal(s, h)
         notifier.close()
+    report_after_flight(log_path, lambda line: print(f"mavrl fly: {line}", flush=True))
     st = result.stats
     print(f"mavrl fly: ended in {result.phase.value}; tick p50 {st.tick_ms_p50:.2f} ms, p99 {st.tick_ms_p99:.2f} ms, "
           f"overruns {st.overruns}, MPC fallbacks {st.mpc_fallbacks}; log {log_path}", flush=True)

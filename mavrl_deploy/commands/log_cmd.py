@@ -1,4 +1,4 @@
-"""`mavrl log info FILE` and `mavrl log export FILE ...`: inspect an MCAP flight log, even a truncated or damaged one."""
+"""`mavrl log info|export|report FILE`: inspect an MCAP flight log (even a truncated or damaged one), or write its report."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("log", help="inspect or export an MCAP flight log (also truncated or damaged ones)",
                        description="Read an MCAP flight log written by `mavrl fly` / `mavrl dry-run` record by "
                                    "record, so a log cut by a crash or damaged on disk still gives what is intact.")
-    s = p.add_subparsers(dest="log_cmd", required=True, metavar="{info,export}")
+    s = p.add_subparsers(dest="log_cmd", required=True, metavar="{info,export,report}")
     i = s.add_parser("info", help="topics, message counts, duration, metadata and any damage")
     i.add_argument("file", help="an .mcap flight log")
     i.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -27,6 +27,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--depth-npz", default=None, metavar="FILE",
                    help="also write the sensor depth frames: depth_mm (N,H,W) uint16, stamp_s, seq, intrinsics")
     e.set_defaults(func=_export)
+    r = s.add_parser("report", help="one self-contained HTML page for the pilot: outcome, path, tracking, timing, events",
+                     description="Write the after-flight report: summary, the path from above (over the obstacle map "
+                                 "when the log holds the world), altitude, attitude and rate tracking, thrust, the "
+                                 "policy's action vs the MPC's command, MPC solve times, loop timing, and every "
+                                 "supervisor event with the depth frame the network saw. Opens in any browser, offline.")
+    r.add_argument("file", help="an .mcap flight log")
+    r.add_argument("--out", default=None, metavar="FILE.html", help="where to write it (default: the log's name, .html)")
+    r.set_defaults(func=_report)
 
 
 _IMAGE_TOPICS = ("/depth", "/depth/input", "/reconstruction")
@@ -192,4 +200,19 @@ def _export(args: argparse.Namespace) -> int:
     print(f"mavrl log: {n} message(s) from {len(topics)} topic(s)", file=sys.stderr)
     for problem in problems:
         print(f"mavrl log: {args.file}: {problem}", file=sys.stderr)
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from mavrl_deploy.flightlog.format import FlightLogError
+    from mavrl_deploy.report.page import ReportError, write_report
+
+    try:
+        rep = write_report(args.file, args.out)
+    except (FlightLogError, ReportError) as exc:
+        print(f"mavrl log report: {exc}", file=sys.stderr)
+        return 1
+    s = rep.summary
+    print(f"{rep.path}: {s.outcome} ({s.reason}); mission time {s.mission_time_s:.1f} s, path {s.path_m:.1f} m, "
+          f"{len(s.failsafes)} failsafe/fault events")
     return 0

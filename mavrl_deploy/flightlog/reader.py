@@ -178,7 +178,7 @@ class FlightLogReader:
                 except _MALFORMED:
                     self.problems.append(LogProblem(0, "corrupt", f"a /depth/calibration at {m.log_time_s:.3f} s is malformed"))
                 continue
-            img = _decode_image(p)
+            img = decode_image(p)
             if img is None or img.dtype != np.uint16:
                 self.problems.append(LogProblem(0, "corrupt", f"a /depth image at {m.log_time_s:.3f} s is malformed"))
                 continue
@@ -192,7 +192,7 @@ class FlightLogReader:
     def network_inputs(self) -> Iterator[tuple[float, np.ndarray]]:
         """(stamp_s, 256x256 uint8) network inputs."""
         for m in self.messages(["/depth/input"]):
-            img = _decode_image(m.payload)
+            img = decode_image(m.payload)
             if img is not None:
                 yield m.publish_time_s, img
 
@@ -255,7 +255,7 @@ class FlightLogReader:
         return LogSummary(self.path, self.size, topics, start, end, meta, self.complete, tuple(self.problems))
 
 
-def _decode_image(p: dict) -> np.ndarray | None:
+def decode_image(p: dict) -> np.ndarray | None:
     try:
         raw = base64.b64decode(p["data"], validate=True)
         w, h, step, enc = int(p["width"]), int(p["height"]), int(p["step"]), p["encoding"]

@@ -1,8 +1,9 @@
 """The mission as a flight log's metadata holds it: written by dry-run and fly, read by the report.
 
 Keys of the "mavrl" metadata record (old logs lack some; the report then leaves those lines out):
-model_name (the manifest's; model and model_manifest_sha256 come from model_location.model_metadata), mission (JSON: goal_enu_m,
-goal_tolerance_m, mission_altitude_m, geofence_radius_m, geofence_min_alt_m, geofence_max_alt_m),
+model_name (the manifest's; model and model_manifest_sha256 come from model_location.model_metadata), mission (JSON:
+goal_enu_m, goal_tolerance_m, mission_altitude_m, geofence_radius_m, geofence_min_alt_m, geofence_max_alt_m, and
+the airframe's hover_thrust, thrust_to_weight, radius_m),
 world (JSON of the simulated world, sim_bridge.world format; dry runs only).
 """
 
@@ -23,6 +24,9 @@ class MissionInfo:
     geofence_radius_m: float
     geofence_min_alt_m: float
     geofence_max_alt_m: float
+    hover_thrust: float
+    thrust_to_weight: float
+    radius_m: float
 
 
 def flight_metadata(cfg, policy, goal_enu_m, world=None) -> dict[str, str]:
@@ -33,7 +37,10 @@ def flight_metadata(cfg, policy, goal_enu_m, world=None) -> dict[str, str]:
                                    "mission_altitude_m": cfg.flight.mission_altitude_m,
                                    "geofence_radius_m": cfg.safety.geofence_radius_m,
                                    "geofence_min_alt_m": cfg.safety.geofence_min_alt_m,
-                                   "geofence_max_alt_m": cfg.safety.geofence_max_alt_m})}
+                                   "geofence_max_alt_m": cfg.safety.geofence_max_alt_m,
+                                   "hover_thrust": cfg.airframe.hover_thrust,
+                                   "thrust_to_weight": cfg.airframe.thrust_to_weight,
+                                   "radius_m": cfg.airframe.radius_m})}
     name = getattr(getattr(policy, "manifest", None), "name", "")
     if name:
         meta["model_name"] = str(name)
@@ -66,7 +73,8 @@ def mission_info(meta: dict[str, str]) -> MissionInfo:
 
     goal_t = tuple(float(x) for x in goal) if isinstance(goal, list) and len(goal) == 3 else None
     return MissionInfo(goal_t, num("goal_tolerance_m"), num("mission_altitude_m"), num("geofence_radius_m"),
-                       num("geofence_min_alt_m"), num("geofence_max_alt_m"))
+                       num("geofence_min_alt_m"), num("geofence_max_alt_m"), num("hover_thrust"), num("thrust_to_weight"),
+                       num("radius_m"))
 
 
 def world_of(meta: dict[str, str]):
