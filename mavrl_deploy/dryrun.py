@@ -200,7 +200,8 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
                  settle_s: float = SETTLE_S, depth_source_factory=None, notifier=None, start_yaw_enu_rad: float = 0.0,
                  log_kind: str = "lockstep", clock_factory: Callable[[object], LockstepClock] | None = None,
                  pilot_start: bool = False, gcs_send_to: tuple[str, int] | None = None,
-                 before_flight: Callable[[object], None] | None = None) -> LockstepFlight:
+                 before_flight: Callable[[object], None] | None = None,
+                 log_sinks: tuple = ()) -> LockstepFlight:
     """Fly one mission in lockstep over real UDP; `hooks(loop, sim, t_s)` run after every sim step.
 
     After the loop ends, the sim keeps running `settle_s` more (nobody commanding), so the caller sees
@@ -210,6 +211,7 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
     pilot_start: fly `[flight] start = "pilot"` (the hooks play the pilot) instead of the dry run's "auto";
     gcs_send_to: the sim's ground-station link sends there; before_flight(sim): run once before the loop starts
     (e.g. a mission upload while a thread paces the sim).
+    log_sinks: get every logged message as written (FlightLogWriter.add_sink: the live view).
     """
     from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
@@ -232,6 +234,8 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
                                                                           **_model_metadata(policy),
                                                                           **flight_metadata(cfg, policy, goal_enu_m, world)})
         attach_foxglove_channels(writer, cfg, goal_enu_m, world)
+        for sink in log_sinks:
+            writer.add_sink(sink)
         flown = (dataclasses.replace(cfg, flight=dataclasses.replace(cfg.flight, start="pilot")) if pilot_start
                  else auto_start_config(cfg))
         loop = build_stack(flown, link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer,
@@ -275,7 +279,7 @@ def auto_start_config(cfg: DroneConfig) -> DroneConfig:
 
 def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, model_dir: str | Path | None = None,
             max_flight_s: float | None = None, print_fn=print, policy=None, mpc=None,
-            notifier=None, report: bool = True) -> DryRunOutput:
+            notifier=None, report: bool = True, log_sinks: tuple = ()) -> DryRunOutput:
     """Start `mavrl sim` as its own process, fly the flight loop against it over UDP, summarise and plot.
 
     goal_enu_m defaults to the world's goal; model_dir to cfg.policy.model_dir. `policy`/`mpc` may be passed
@@ -324,6 +328,8 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
                                            **_model_metadata(policy),
                                            **flight_metadata(cfg, policy, goal, world)})
         attach_foxglove_channels(writer, cfg, goal, world)
+        for sink in log_sinks:
+            writer.add_sink(sink)
         loop = build_stack(auto_start_config(cfg), link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer,
                            clock=clock, goal_enu_m=goal, notifier=notifier)
         previous = signal.getsignal(signal.SIGTERM) if _main_thread() else None
@@ -364,7 +370,7 @@ def lockstep_config(cfg: DroneConfig) -> DroneConfig:
 
 def dry_run_lockstep(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, model_dir: str | Path | None = None,
                      max_flight_s: float | None = None, print_fn=print, policy=None, mpc=None,
-                     title: str = "lockstep dry run", report: bool = True) -> DryRunOutput:
+                     title: str = "lockstep dry run", report: bool = True, log_sinks: tuple = ()) -> DryRunOutput:
     """`dry_run` against the in-process lockstep sim (`fly_lockstep`: the same loop, MAVLink over UDP, camera,
     MPC and supervisor, the sim stepping while the loop sleeps): deterministic, and it flies on a machine too
     busy for real time. Writes flight.mcap, summary.json, trajectory.png, world.json and flight.html to out_dir.
@@ -377,7 +383,8 @@ def dry_run_lockstep(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m
     out.mkdir(parents=True, exist_ok=True)
     world.save(out / "world.json")
     f = fly_lockstep(cfg, world, goal, policy, mpc, out / "flight.mcap",
-                     max_sim_s=max_flight_s or cfg.flight.mission_timeout_s + 60.0, log_kind="dry-run-lockstep")
+                     max_sim_s=max_flight_s or cfg.flight.mission_timeout_s + 60.0, log_kind="dry-run-lockstep",
+                     log_sinks=log_sinks)
     summary = summarize(f.result, world, goal, cfg.airframe.radius_m, crashed=f.sim.crash is not None,
                         motor_saturation_pct=100.0 * f.sim.autopilot.quad.motor_stats.saturated_fraction)
     plot_path, summary_path = out / "trajectory.png", out / "summary.json"

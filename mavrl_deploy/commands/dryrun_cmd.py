@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from mavrl_deploy.commands.argtypes import finite_float, positive_float
+from mavrl_deploy.viz.live import add_live_arguments
 
 DESCRIPTION = """\
 Start the simulated drone (`mavrl sim`) as its own process, fly the flight daemon's loop against it over
@@ -41,6 +42,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="fly against the simulated PX4 (default) or ArduCopter; sets [mavlink] autopilot")
     p.add_argument("--ardupilot-mode", choices=("GUIDED", "GUIDED_NOGPS"), default=None,
                    help="ArduPilot companion mode (default: [mavlink] ardupilot_mode, GUIDED)")
+    add_live_arguments(p)
     p.set_defaults(func=_run)
 
 
@@ -61,6 +63,7 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.dryrun import DryRunError, dry_run, dry_run_lockstep
     from mavrl_deploy.manifest import ManifestError
     from mavrl_deploy.model_location import model_dir_for
+    from mavrl_deploy.viz.live import LiveViewError, start_live
     from sim_bridge.server import load_world_arg
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -76,10 +79,18 @@ def _run(args: argparse.Namespace) -> int:
     model = model_dir_for(args.model, cfg.policy.model_dir)
     print(f"mavrl dry-run: world {args.world} ({world.n_obstacles} obstacles), output {out}", flush=True)
     try:
+        live = start_live(args, lambda line: print(f"mavrl dry-run: {line}", flush=True))
+    except (LiveViewError, ValueError) as exc:
+        print(f"mavrl dry-run: {exc}", file=sys.stderr)
+        return 2
+    try:
         fly = dry_run_lockstep if args.lockstep else dry_run
         res = fly(cfg, world, out, goal_enu_m=args.goal, model_dir=model, max_flight_s=args.max_flight_s,
-                  print_fn=lambda line: print(line, flush=True))
+                  print_fn=lambda line: print(line, flush=True), log_sinks=(live,) if live else ())
     except (DryRunError, ManifestError) as exc:
         print(f"mavrl dry-run: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if live is not None:
+            live.close()
     return 0 if res.summary.outcome == "arrived" and res.result.phase.value == "done" else 1

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from mavrl_deploy.commands.argtypes import finite_float
+from mavrl_deploy.viz.live import add_live_arguments
 
 DESCRIPTION = """\
 [flight] start = "pilot" (the default; --start overrides it): never arm, never switch modes by itself. After
@@ -48,6 +49,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", default=None, metavar="DIR",
                    help="model folder, relative to the working directory (default: [policy] model_dir, relative to "
                         "the package root)")
+    add_live_arguments(p)
     p.set_defaults(func=_run)
 
 
@@ -91,6 +93,7 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.report.page import report_after_flight
     from mavrl_deploy.systemd_notify import SystemdNotifier
     from mavrl_deploy.viz.channels import attach_foxglove_channels
+    from mavrl_deploy.viz.live import LiveViewError, start_live
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     cfg = load_drone_config(args.config)
@@ -139,6 +142,16 @@ def _run(args: argparse.Namespace) -> int:
         print(f"mavrl fly: {exc}", file=sys.stderr)
         return 1
     attach_foxglove_channels(writer, cfg, args.goal)
+    try:
+        live = start_live(args, lambda line: print(f"mavrl fly: {line}", flush=True))
+    except (LiveViewError, ValueError) as exc:
+        writer.close()
+        depth.close()
+        link.close()
+        print(f"mavrl fly: {exc}", file=sys.stderr)
+        return 1
+    if live is not None:
+        writer.add_sink(live)
     loop = build_stack(cfg, link=link, depth_source=depth, policy=policy, mpc=mpc, log=writer, clock=clock,
                        goal_enu_m=args.goal, notifier=notifier)
     signals = {"n": 0}
@@ -163,6 +176,8 @@ def _run(args: argparse.Namespace) -> int:
         for s, h in previous.items():
             signal.signal(s, h)
         notifier.close()
+        if live is not None:
+            live.close()
     report_after_flight(log_path, lambda line: print(f"mavrl fly: {line}", flush=True))
     st = result.stats
     print(f"mavrl fly: ended in {result.phase.value}; tick p50 {st.tick_ms_p50:.2f} ms, p99 {st.tick_ms_p99:.2f} ms, "
