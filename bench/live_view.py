@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from mavrl_deploy.config import load_sim_config
     from mavrl_deploy.dryrun import load_policy_and_mpc, lockstep_config, resolve_model
-    from sim_bridge.world import generate_world
+    from sim_bridge.world.generator import generate_world
 
     cfg = lockstep_config(load_sim_config())
     policy, mpc = load_policy_and_mpc(cfg, resolve_model(args.model))
