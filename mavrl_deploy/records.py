@@ -178,6 +178,8 @@ class Telemetry:
     reset_counter: int = -1             # ODOMETRY.reset_counter (an EKF reset bumps it); -1 unknown
     pos_boot_s: float = math.nan        # the autopilot's own stamp of the position sample (boot clock)
     att_boot_s: float = math.nan        # ... and of the attitude sample
+    servo_pwm_us: tuple[int, ...] = ()  # main outputs 1..8 as SERVO_OUTPUT_RAW / ACTUATOR_OUTPUT_STATUS last gave them
+    servo_t_s: float = math.nan         # when those arrived (flight clock); NaN = the autopilot reports none
 
     @property
     def pos_valid(self) -> bool:

@@ -132,3 +132,35 @@ def test_log_with_protobuf_channels_reads_as_before(flown):
     assert set(TOPICS) | {"/tf", "/scene"} <= set(s.topics)
     assert n == sum(c for t, c in s.topics.items() if t not in ("/tf", "/scene"))
     assert frames == s.topics["/depth"]
+
+
+def _panel_ids(node) -> list[str]:
+    return [node] if isinstance(node, str) else _panel_ids(node["first"]) + _panel_ids(node["second"])
+
+
+def test_shipped_layout_opens_3d_depth_plots_and_events_on_logged_topics(flown):
+    """docs/foxglove-layout.json: every panel it lays out is configured, and every topic and frame it names is in a log."""
+    import json
+    import re
+
+    from conftest import REPO_ROOT
+
+    _, _, path = flown
+    layout = json.loads((REPO_ROOT / "docs" / "foxglove-layout.json").read_text())
+    panels = layout["configById"]
+    assert sorted(_panel_ids(layout["layout"])) == sorted(panels)
+    assert {p.split("!")[0] for p in panels} >= {"3D", "Image", "Plot", "RosOut", "StateTransitions"}
+    named = set()
+    for cfg in panels.values():
+        named |= set(cfg.get("topics", {}))
+        named |= {v for k, v in cfg.get("imageMode", {}).items() if k == "imageTopic"}
+        named |= {t["cameraInfoTopic"] for t in cfg.get("topics", {}).values() if "cameraInfoTopic" in t}
+        named |= {re.match(r"(/[^.\[]+)", p["value"]).group(1) for p in cfg.get("paths", [])}
+        if "topicToRender" in cfg:
+            named.add(cfg["topicToRender"])
+    with FlightLogReader(path) as reader:
+        topics = set(reader.summary().topics)
+    assert named <= topics, named - topics
+    three_d = next(cfg for pid, cfg in panels.items() if pid.startswith("3D!"))
+    assert three_d["followTf"] == BODY_FRAME and "/scene" in three_d["topics"]
+    assert {f"frame:{f}" for f in (WORLD_FRAME, BODY_FRAME, CAMERA_FRAME, OPTICAL_FRAME)} == set(three_d["transforms"])

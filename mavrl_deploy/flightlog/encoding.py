@@ -81,7 +81,8 @@ def telemetry_payload(tm) -> dict:
             "custom_mode": int(tm.mode.custom_mode), "landed_state": name_of(tm.landed_state),
             "system_status": int(tm.system_status), "battery_v": num(tm.battery_v), "battery_pct": num(tm.battery_pct),
             "home_valid": bool(tm.home_valid), "home_enu_m": nums(tm.home_enu_m), "autopilot": str(tm.autopilot),
-            "reset_counter": int(tm.reset_counter)}
+            "reset_counter": int(tm.reset_counter), "servo_pwm_us": [int(v) for v in getattr(tm, "servo_pwm_us", ())],
+            "servo_t_s": num(getattr(tm, "servo_t_s", math.nan))}
 
 
 def state_payload(s) -> dict:

@@ -42,7 +42,8 @@ SCHEMAS: dict[str, dict] = {
         "pos_enu_m": _vec(3), "vel_enu_m_s": _vec(3), "q_enu_flu": _vec(4), "rates_flu_rad_s": _vec(3),
         "yaw_enu_rad": _NUM, "armed": _BOOL, "mode": _STR, "custom_mode": _INT, "landed_state": _STR,
         "system_status": _INT, "battery_v": _NUM, "battery_pct": _NUM, "home_valid": _BOOL,
-        "home_enu_m": _vec(3), "autopilot": _STR, "reset_counter": _INT}),
+        "home_enu_m": _vec(3), "autopilot": _STR, "reset_counter": _INT,
+        "servo_pwm_us": {"type": "array", "items": _INT}, "servo_t_s": _NUM}),
     "mavrl.State": _obj("mavrl.State", "estimator.StateEstimate at t_s (flight clock), ENU/FLU", {
         "t_s": _NUM, "pos_enu_m": _vec(3), "vel_enu_m_s": _vec(3), "accel_enu_m_s2": _vec(3), "q_enu_flu": _vec(4),
         "rates_flu_rad_s": _vec(3), "yaw_enu_rad": _NUM, "pos_std_m": _vec(3), "vel_std_m_s": _vec(3),

@@ -15,6 +15,11 @@ from mavrl_deploy.mavlink.modes import UNKNOWN_MODE, FlightMode, LandedState, de
 from mavrl_deploy.mavlink.telemetry import LinkStats, Telemetry
 from mavrl_deploy.mavlink.wire import mavlink
 
+# Main outputs kept from SERVO_OUTPUT_RAW / ACTUATOR_OUTPUT_STATUS (a quad's motors are among the first eight).
+SERVO_CHANNELS = 8
+# ACTUATOR_OUTPUT_STATUS values in this range are PWM microseconds (PX4's PWM outputs); others are not motor PWM.
+PWM_RANGE_US = (500.0, 2500.0)
+
 # Keep the last STATUSTEXTs to explain a rejected command (ArduPilot sends them to every link;
 # PX4 only to links that heard a GCS heartbeat, docs/px4.md).
 STATUSTEXT_KEEP = 16
@@ -71,6 +76,8 @@ class TelemetryParser:
         self._battery_pct = math.nan
         self._home = NAN3
         self._reset_counter = -1
+        self._servo: tuple[int, ...] = ()
+        self._servo_t = math.nan
         self._our_ids: tuple[int, int] | None = None
 
     def set_our_ids(self, system: int, component: int) -> None:
@@ -97,7 +104,7 @@ class TelemetryParser:
             armed=self._armed, mode=self._mode, landed_state=self._landed, system_status=self._system_status,
             battery_v=self._battery_v, battery_pct=self._battery_pct, home_valid=bool(np.all(np.isfinite(self._home))),
             home_enu_m=self._home, autopilot=self.autopilot, reset_counter=self._reset_counter,
-            pos_boot_s=self._pos_boot, att_boot_s=self._att_boot)
+            pos_boot_s=self._pos_boot, att_boot_s=self._att_boot, servo_pwm_us=self._servo, servo_t_s=self._servo_t)
 
     def handle(self, msg, recv_t_s: float) -> bool:
         st = self.stats
@@ -254,6 +261,23 @@ class TelemetryParser:
         self.mission_current = (int(msg.seq), int(msg.total))
         return False
 
+    def _on_servo_output_raw(self, msg, recv_t_s: float) -> bool:
+        if int(getattr(msg, "port", 0) or 0) != 0:       # port 1 = outputs 9-16 in the 8-channel message
+            return False
+        self._servo = tuple(int(getattr(msg, f"servo{i}_raw", 0) or 0) for i in range(1, SERVO_CHANNELS + 1))
+        self._servo_t = recv_t_s
+        return False        # not kinematics: it rides along in the next snapshot
+
+    def _on_actuator_output_status(self, msg, recv_t_s: float) -> bool:
+        n = min(int(msg.active), SERVO_CHANNELS, len(msg.actuator))
+        vals = [float(v) for v in msg.actuator[:n]]
+        if n == 0 or not all(math.isfinite(v) and PWM_RANGE_US[0] <= v <= PWM_RANGE_US[1] for v in vals):
+            self.stats.invalid_values += int(n > 0)
+            return False
+        self._servo = tuple(int(round(v)) for v in vals)
+        self._servo_t = recv_t_s
+        return False
+
     def _on_command_ack(self, msg, recv_t_s: float) -> bool:
         if self._our_ids is not None:
             tsys, tcomp = getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)
@@ -299,6 +323,8 @@ _HANDLERS: dict[str, Callable] = {
     "EXTENDED_SYS_STATE": TelemetryParser._on_extended_sys_state,
     "HOME_POSITION": TelemetryParser._on_home_position,
     "PARAM_VALUE": TelemetryParser._on_param_value,
+    "SERVO_OUTPUT_RAW": TelemetryParser._on_servo_output_raw,
+    "ACTUATOR_OUTPUT_STATUS": TelemetryParser._on_actuator_output_status,
     "COMMAND_ACK": TelemetryParser._on_command_ack,
     "STATUSTEXT": TelemetryParser._on_statustext,
     "MISSION_COUNT": TelemetryParser._on_mission,

@@ -18,8 +18,10 @@ from mavrl_deploy.flightlog.reader import FlightLogReader, decode_image
 from mavrl_deploy.report.metadata import MissionInfo, mission_info, world_of
 
 IMAGE_TOPICS = ("/depth/input", "/reconstruction")
-TOPICS = ("/telemetry", "/state", "/setpoint", "/mpc", "/action", "/loop_timing", "/supervisor/event", "/actuators",
-          *IMAGE_TOPICS)
+TOPICS = ("/telemetry", "/state", "/setpoint", "/mpc", "/action", "/loop_timing", "/supervisor/event", *IMAGE_TOPICS)
+# PWM (us) of a motor output: a channel is a motor when it rose above IDLE while armed; 0..1 maps MIN..MAX
+# (PX4's PWM_MAIN_MIN/MAX defaults).
+PWM_MIN_US, PWM_MAX_US, PWM_IDLE_US = 1000.0, 2000.0, 1000.0
 
 
 @dataclass(frozen=True)
@@ -91,7 +93,7 @@ class FlightData:
     cpu_ms: Series
     overruns: int
     overrun_t_s: np.ndarray
-    motor_outputs: Series             # (N, motors) 0..1 where the autopilot reports them (/actuators)
+    motor_outputs: Series             # (N, motors) 0..1 while armed, where the autopilot reports its outputs
     images: dict[str, list[tuple[float, dict]]] = field(default_factory=dict)
     problems: tuple[LogProblem, ...] = ()
     complete: bool = True
@@ -120,6 +122,19 @@ def rpy_of(q_wxyz: np.ndarray) -> np.ndarray:
         pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
         yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.stack([roll, pitch, yaw], axis=1)
+
+
+def motor_outputs(rows: list[tuple[float, list[float]]]) -> Series:
+    """(t, PWM per output) samples while armed -> the motor channels' outputs 0..1 (empty when none was a motor)."""
+    width = max((len(v) for _, v in rows), default=0)
+    rows = [(t, v) for t, v in rows if len(v) == width and width]
+    if not rows:
+        return Series(np.zeros(0), np.zeros((0, 0)))
+    pwm = np.array([v for _, v in rows], dtype=float)
+    motors = np.nonzero(np.any(pwm > PWM_IDLE_US, axis=0))[0]
+    if not len(motors):
+        return Series(np.zeros(0), np.zeros((0, 0)))
+    return Series(np.array([t for t, _ in rows]), (pwm[:, motors] - PWM_MIN_US) / (PWM_MAX_US - PWM_MIN_US))
 
 
 def _vec(v, n: int) -> list[float]:
@@ -155,6 +170,9 @@ def load_flight(path: str | Path) -> FlightData:
                     rows["rates"].append((_num(p.get("att_t_s", t)), _vec(p.get("rates_flu_rad_s"), 3)))
                     rows["tel_age"].append((m.log_time_s, (m.log_time_s - t) * 1e3))
                     autopilot = str(p.get("autopilot") or autopilot)
+                    servo_t = p.get("servo_t_s")
+                    if servo_t is not None and p.get("armed") and (not rows["motors"] or rows["motors"][-1][0] != servo_t):
+                        rows["motors"].append((float(servo_t), [float(v) for v in p.get("servo_pwm_us") or []]))
                     mode = str(p.get("mode") or "")
                     if mode and (not modes or modes[-1] != mode):
                         modes.append(mode)
@@ -192,8 +210,6 @@ def load_flight(path: str | Path) -> FlightData:
                 elif topic == "/supervisor/event":
                     events.append(Event(t, str(p.get("from_phase", "")), str(p.get("to_phase", "")), str(p.get("code", "")),
                                         str(p.get("reason", ""))))
-                elif topic == "/actuators":
-                    rows["motors"].append((t, [_num(x) for x in p.get("outputs_norm") or []]))
                 elif topic in IMAGE_TOPICS:
                     images[topic].append((m.publish_time_s, p))
             except (TypeError, ValueError, AttributeError):
@@ -203,9 +219,7 @@ def load_flight(path: str | Path) -> FlightData:
         items.sort(key=lambda it: it[0])
     q = Series.of(rows["q"], 4)
     sp_q = Series.of(rows["sp_q"], 4)
-    motors = [r for r in rows["motors"] if r[1]]
-    width = max((len(r[1]) for r in motors), default=0)
-    motors = [(t, v) for t, v in motors if len(v) == width]
+    motors = motor_outputs(rows["motors"])
     return FlightData(
         path=Path(path), meta=meta, mission=mission_info(meta), world=world_of(meta), events=events,
         pos_enu_m=Series.of(rows["pos"], 3), vel_enu_m_s=Series.of(rows["vel"], 3), rpy_rad=Series(q.t_s, rpy_of(q.values)),
@@ -216,5 +230,5 @@ def load_flight(path: str | Path) -> FlightData:
         mpc_fallback_t_s=np.array(fallback_t), mpc_fallback_reasons=reasons,
         action_accel_m_s2=Series.of(rows["act"], 3), action_yaw_rate_rad_s=Series.of(rows["yawr"]),
         depth_age_ms=Series.of(rows["dage"]), tick_ms=Series.of(rows["tick"]), cpu_ms=Series.of(rows["cpu"]),
-        overruns=overruns, overrun_t_s=np.array(overrun_t), motor_outputs=Series.of(motors, width or None), images=images,
+        overruns=overruns, overrun_t_s=np.array(overrun_t), motor_outputs=motors, images=images,
         problems=problems, complete=complete)

@@ -73,6 +73,11 @@ def _bands(ax, d: FlightData, t_end: float) -> None:
             ax.axvline(e.t_s, color="#c62828", lw=0.8, ls="--", alpha=0.8)
 
 
+def _legend(ax, **kw) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
+
+
 def _t_end(d: FlightData) -> float:
     ends = [s.t_s[-1] for s in (d.pos_enu_m, d.tick_ms) if len(s)] + [e.t_s for e in d.events[-1:]]
     return max(ends) if ends else 1.0
@@ -134,7 +139,7 @@ def path_figure(d: FlightData, s: Summary) -> str:
     ax.set_aspect("equal")
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
-    ax.legend(loc="best", fontsize=8)
+    _legend(ax, loc="best", fontsize=8)
     return to_svg(fig)
 
 
@@ -163,7 +168,7 @@ def altitude_figure(d: FlightData) -> str:
                     xycoords="axes fraction", fontsize=8, color="#c62828")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("z up (m)")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.28), fontsize=8, ncol=4, frameon=False)
+    _legend(ax, loc="upper center", bbox_to_anchor=(0.5, -0.28), fontsize=8, ncol=4, frameon=False)
     return to_svg(fig)
 
 
@@ -184,7 +189,7 @@ def _tracking(d: FlightData, actual: Series, setpoint: Series, names: tuple[str,
             ts, vs = _thin(setpoint.t_s, setpoint.values[:, k] * scale)
             ax.plot(ts, vs, label="setpoint", **SETPOINT_STYLE)
         ax.set_ylabel(f"{name} ({unit})")
-    axes[0].legend(loc="upper right", fontsize=8, ncol=2)
+    _legend(axes[0], loc="upper right", fontsize=8, ncol=2)
     axes[-1].set_xlabel("time (s)")
     return to_svg(fig)
 
@@ -214,16 +219,16 @@ def thrust_figure(d: FlightData) -> str:
         ax.axhline(hover, color="#555555", ls="--", lw=0.8, label="hover thrust")
     ax.set_ylim(-0.02, 1.02)
     ax.set_ylabel("thrust")
-    ax.legend(loc="upper right", fontsize=8)
+    _legend(ax, loc="upper right", fontsize=8)
     if rows == 2:
         ax2 = axes[1, 0]
         _bands(ax2, d, _t_end(d))
         for k in range(d.motor_outputs.values.shape[1]):
             t, v = _thin(d.motor_outputs.t_s, d.motor_outputs.values[:, k])
             ax2.plot(t, v, lw=0.8, label=f"motor {k + 1}")
-        ax2.axhline(1.0, color="#c62828", ls=":", lw=1)
+        ax2.axhline(1.0, color="#c62828", ls=":", lw=1, label="PWM max")
         ax2.set_ylabel("motor output (0..1)")
-        ax2.legend(loc="upper right", fontsize=8, ncol=4)
+        _legend(ax2, loc="upper right", fontsize=8, ncol=4)
     axes[-1, 0].set_xlabel("time (s)")
     return to_svg(fig)
 
@@ -290,7 +295,7 @@ def policy_figure(d: FlightData) -> str:
             ax.plot(*_thin(cmd.t_s[sel], cmd.values[sel, k]), label="MPC command", **SETPOINT_STYLE)
         ax.step(act.t_s, act.values[:, k], where="post", color="#1b5e20", lw=1.4, label="policy action")
         ax.set_ylabel(f"{names[k]} (m/s²)")
-    axes[0].legend(loc="upper right", fontsize=8, ncol=3)
+    _legend(axes[0], loc="upper right", fontsize=8, ncol=3)
     ax = axes[3]
     _bands(ax, d, t_end)
     if len(d.sp_rates_flu_rad_s):
@@ -302,7 +307,7 @@ def policy_figure(d: FlightData) -> str:
     ax.set_ylabel("yaw rate (rad/s)")
     ax.set_xlabel("time (s)")
     ax.set_xlim(lo, hi)
-    ax.legend(loc="upper right", fontsize=8, ncol=2)
+    _legend(ax, loc="upper right", fontsize=8, ncol=2)
     return to_svg(fig)
 
 
@@ -319,7 +324,7 @@ def mpc_figure(d: FlightData) -> str:
         a1.plot(d.mpc_fallback_t_s, sm.values[i], "x", color="#c62828", ms=6, label="fallback")
     a1.set_xlabel("time (s)")
     a1.set_ylabel("MPC solve (ms)")
-    a1.legend(loc="upper right", fontsize=8)
+    _legend(a1, loc="upper right", fontsize=8)
     vals = sm.values[np.isfinite(sm.values)]
     a2.hist(vals, bins=40, color="#607d8b")
     a2.set_xlabel("solve (ms)")
@@ -341,7 +346,7 @@ def timing_figure(d: FlightData) -> str:
     ax.axvline(np.percentile(vals, 99), color="#c62828", ls="--", lw=1, label=f"p99 {np.percentile(vals, 99):.2f} ms")
     ax.set_xlabel("tick (ms)")
     ax.set_ylabel("ticks")
-    ax.legend(fontsize=8)
+    _legend(ax, fontsize=8)
     ax = axes[0, 1]
     _bands(ax, d, _t_end(d))
     ax.plot(*_thin(d.tick_ms.t_s, d.tick_ms.values), lw=0.6, color="#455a64", label="tick")
@@ -352,7 +357,7 @@ def timing_figure(d: FlightData) -> str:
     ax.set_title(f"overruns: {d.overruns}", fontsize=9)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("ms")
-    ax.legend(fontsize=8, loc="upper right")
+    _legend(ax, fontsize=8, loc="upper right")
     ax = axes[1, 0]
     _bands(ax, d, _t_end(d))
     if len(d.depth_age_ms):

@@ -12,11 +12,12 @@ from pathlib import Path
 import numpy as np
 
 from mavrl_deploy.report import figures
-from mavrl_deploy.report.data import FlightData, load_flight
+from mavrl_deploy.report.data import PWM_MAX_US, PWM_MIN_US, FlightData, Series, load_flight
 from mavrl_deploy.report.summary import Summary, summarize
 from mavrl_deploy.report.thumbs import depth_thumbnail, reconstruction_thumbnail
 
 GENERATOR = "mavrl log report"
+SATURATED = 0.95                  # a motor output at or above this share of its range counts as saturated
 # Sections in page order: (id, title). Tests check every one rendered.
 SECTIONS = (("summary", "Summary"), ("path", "Path from above"), ("altitude", "Altitude"),
             ("attitude", "Attitude tracking"), ("rates", "Rate tracking"), ("thrust", "Thrust and motors"),
@@ -132,8 +133,9 @@ def events_table(d: FlightData) -> str:
 def render(d: FlightData) -> tuple[str, Summary]:
     s = summarize(d, d.mission.radius_m if math.isfinite(d.mission.radius_m) else 0.0)
     name = d.path.name
-    motors = ("Motor outputs as the autopilot reported them; saturation share "
-              f"{100.0 * float(np.mean(np.any(d.motor_outputs.values >= 0.98, axis=1))):.1f} % of samples."
+    motors = (f"Motor outputs while armed, as the autopilot reported them ({d.motor_outputs.values.shape[1]} motors, "
+              f"0..1 = PWM {PWM_MIN_US:.0f}..{PWM_MAX_US:.0f} us): a motor at the top (>= {SATURATED:.2f}) in "
+              f"{100.0 * saturation_share(d.motor_outputs):.1f} % of {len(d.motor_outputs)} samples."
               if len(d.motor_outputs) else
               "Motor saturation: not in this log (the autopilot sent no ACTUATOR_OUTPUT_STATUS / SERVO_OUTPUT_RAW).")
     fb = ", ".join(f"{k} {v}" for k, v in sorted(d.mpc_fallback_reasons.items())) or "none"
@@ -179,6 +181,11 @@ def render(d: FlightData) -> tuple[str, Summary]:
             f"<div class='sub'>{html.escape(str(d.path))} · report written {when}</div></header><main>{body}</main>"
             "</body></html>")
     return page, s
+
+
+def saturation_share(motors: Series) -> float:
+    """The share of samples in which any motor output is at the top of its range."""
+    return float(np.mean(np.any(motors.values >= SATURATED, axis=1))) if len(motors) else 0.0
 
 
 class ReportError(RuntimeError):
