@@ -27,6 +27,9 @@ MAG_NED_GAUSS = (0.21, 0.017, 0.42)
 PX4_SENSORS_PRESENT, PX4_SENSORS_ENABLED, PX4_SENSORS_HEALTH = 16793645, 16859181, 857786431
 PX4_CAPABILITIES, PX4_FLIGHT_SW_VERSION, PX4_OS_SW_VERSION = 59647, 17694848, 101854463
 
+# Motor outputs as PX4's defaults map them (PWM_MAIN_MIN / MAX / DISARM, us); SIH streams them at 10 Hz.
+PWM_MIN_US, PWM_MAX_US, PWM_DISARMED_US = 1000.0, 2000.0, 900
+
 # Battery: 5-inch quad on a 4S LiPo draws ~10 A at hover (~1.3 A/N plus electronics).
 BATTERY_AMPS_PER_NEWTON = 1.2
 BATTERY_IDLE_AMPS = 0.4
@@ -185,6 +188,19 @@ def vfr_hud(t: TelemetryView, thrust_norm: float):
     return mavlink.MAVLink_vfr_hud_message(t.speed_xy_m_s, t.speed_xy_m_s, int(t.heading_deg) % 360,
                                            int(round(thrust_norm * 100)), HOME_ALT_AMSL_M + t.height_m,
                                            t.climb_m_s)
+
+
+def servo_output_raw(boot_us: int, pwm_us: list[int]):
+    """SERVO_OUTPUT_RAW port 0 (main outputs 1..8, PX4's disarmed 900 us on the unused ones), as PX4 SIH sends it."""
+    pwm = (list(pwm_us) + [PWM_DISARMED_US] * 8)[:8]
+    return mavlink.MAVLink_servo_output_raw_message(boot_us & 0xFFFFFFFF, 0, *pwm)
+
+
+def motor_pwm_us(armed: bool, thrust_norm_per_motor) -> list[int]:
+    """PX4's output mapping: 0..1 of a motor's thrust curve -> PWM_MAIN_MIN..MAX; disarmed = PWM_MAIN_DISARM."""
+    if not armed:
+        return [PWM_DISARMED_US] * len(thrust_norm_per_motor)
+    return [int(round(PWM_MIN_US + (PWM_MAX_US - PWM_MIN_US) * min(max(float(u), 0.0), 1.0))) for u in thrust_norm_per_motor]
 
 
 def attitude_target(boot_ms: int, type_mask: int, q_sp_enu_flu, rates_sp_flu, thrust_norm: float):

@@ -28,6 +28,7 @@ class Px4Telemetry:
             (m.MAVLINK_MSG_ID_TIMESYNC, 10.0, lambda: messages.timesync(self.time_s)),
             (m.MAVLINK_MSG_ID_ALTITUDE, 10.0, lambda: messages.altitude(self._telemetry(), self.home_enu_m[2])),
             (m.MAVLINK_MSG_ID_VFR_HUD, 10.0, lambda: messages.vfr_hud(self._telemetry(), self._thrust_sp)),
+            (m.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 10.0, self._servo_output_raw),
             (m.MAVLINK_MSG_ID_ATTITUDE_TARGET, 10.0, lambda: messages.attitude_target(
                 self._telemetry().boot_ms, self._att_target_mask, self._q_sp, self._rates_sp_flu, self._thrust_sp)),
             (m.MAVLINK_MSG_ID_SYS_STATUS, 5.0, lambda: messages.sys_status(*self._battery())),
@@ -52,6 +53,11 @@ class Px4Telemetry:
             self._telem = telemetry_view(st, self.time_s)
             self._telem_state = st
         return self._telem
+
+    def _servo_output_raw(self):
+        """The four motors' outputs (quad-x order, as the quadrotor's allocator left them) in PX4's PWM mapping."""
+        u = self.quad.newton_to_thrust_norm(4.0 * self.quad.motor_thrusts_n)   # each motor on the collective curve
+        return messages.servo_output_raw(self._telemetry().boot_us, messages.motor_pwm_us(self.armed, u))
 
     def _highres_imu(self):
         t = self._telemetry()
