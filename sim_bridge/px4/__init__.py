@@ -13,9 +13,10 @@ Link and identity
 - telemetry (PX4 "onboard" stream rates): ATTITUDE 2x and ATTITUDE_QUATERNION, HIGHRES_IMU,
   GLOBAL_POSITION_INT 1x `[sim] telemetry_rate_hz` (50-250 Hz); LOCAL_POSITION_NED and ODOMETRY
   (frame_id = child_frame_id = 1, MAV_FRAME_LOCAL_NED: velocity in NED) 30 Hz; TIMESYNC, ALTITUDE,
-  VFR_HUD, ATTITUDE_TARGET, SERVO_OUTPUT_RAW (the four motors, PWM 1000-2000 us, 900 disarmed) 10 Hz; SYS_STATUS (draining battery) and EXTENDED_SYS_STATE (landed state)
-  5 Hz; HOME_POSITION and BATTERY_STATUS 0.5 Hz. SET_MESSAGE_INTERVAL changes a rate; REQUEST_MESSAGE
-  answers at once (AUTOPILOT_VERSION, HOME_POSITION, any streamed message).
+  VFR_HUD, ATTITUDE_TARGET, SERVO_OUTPUT_RAW (the four motors, PWM 1000-2000 us, 900 disarmed) 10 Hz;
+  SYS_STATUS (draining battery) and EXTENDED_SYS_STATE (landed state) 5 Hz; HOME_POSITION and BATTERY_STATUS
+  0.5 Hz. SET_MESSAGE_INTERVAL changes a rate; REQUEST_MESSAGE answers at once (AUTOPILOT_VERSION,
+  HOME_POSITION, any streamed message).
 - TIMESYNC: it sends requests (tc1 = 0, ts1 = its clock in ns) and answers a peer's request with
   tc1 = its clock, ts1 = the peer's ts1.
 - STATUSTEXT goes only to links that have sent a ground-station heartbeat (MAV_TYPE_GCS), split in
