@@ -126,10 +126,12 @@ def path_figure(d: FlightData, s: Summary) -> str:
             ax.add_patch(Circle(goal[:2], d.mission.goal_tolerance_m, fill=False, ls="--", color="#d32f2f"))
         extent += [np.array(goal[:2]), np.array(goal[:2])]
     t = d.pos_enu_m.t_s[ok]
-    for e in s.failsafes:
+    for n, e in enumerate(s.failsafes):
         i = int(np.clip(np.searchsorted(t, e.t_s), 0, len(t) - 1))
         ax.plot(*pts[i], "X", color="#c62828", ms=10, zorder=7)
-        ax.annotate(e.code, pts[i], textcoords="offset points", xytext=(6, 6), fontsize=8, color="#c62828")
+        # alternate above and below: failsafes in a row happen close together
+        ax.annotate(e.code, pts[i], textcoords="offset points", xytext=(6, 8 if n % 2 == 0 else -14), fontsize=8,
+                    color="#c62828")
     lo, hi = np.min(extent, axis=0) - 3.0, np.max(extent, axis=0) + 3.0
     centre, half = (lo + hi) / 2.0, (hi - lo) / 2.0
     half = np.maximum(half, MAP_MIN_ASPECT * half.max())     # a long straight flight still shows the map around it

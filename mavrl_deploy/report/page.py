@@ -91,7 +91,8 @@ def summary_block(d: FlightData, s: Summary) -> str:
              ("flight time (first to last telemetry)", _fmt(s.flight_time_s, "s")),
              ("path flown (horizontal, avoid phase)", _fmt(s.path_m, "m")),
              ("mean / max speed", f"{_fmt(s.mean_speed_m_s, digits=2)} / {_fmt(s.max_speed_m_s, 'm/s', 2)}"),
-             ("closest obstacle", _fmt(s.closest_obstacle_m, "m", 2) if d.world is not None else "world not in the log"),
+             ("closest obstacle", "world not in the log" if d.world is None else
+              "none (an obstacle-free world)" if d.world.n_obstacles == 0 else _fmt(s.closest_obstacle_m, "m", 2)),
              ("distance to the goal at the end", _fmt(s.goal_distance_m, "m", 2)),
              ("failsafe / fault events", str(len(s.failsafes))),
              ("autopilot", (d.autopilot or "unknown") + (f", modes {' → '.join(d.modes[:6])}" if d.modes else "")),
