@@ -13,8 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mavrl_deploy.flightlog.format import MPC_SETPOINT_KINDS, NOMINAL_EVENT_CODES, LogProblem
+from mavrl_deploy.flightlog.format import MPC_SETPOINT_KINDS, LogProblem
 from mavrl_deploy.flightlog.reader import FlightLogReader, decode_image
+from mavrl_deploy.records import EventCode, Severity
 from mavrl_deploy.report.metadata import MissionInfo, mission_info, world_of
 
 IMAGE_TOPICS = ("/depth/input", "/reconstruction")
@@ -54,13 +55,21 @@ class Event:
         return self.from_phase != self.to_phase
 
     @property
+    def severity(self) -> Severity:
+        """records.EventCode's severity; a code this version does not know counts as a notice."""
+        try:
+            return EventCode(self.code).severity
+        except ValueError:
+            return Severity.NOTICE
+
+    @property
     def nominal(self) -> bool:
-        return self.code in NOMINAL_EVENT_CODES
+        return self.severity is Severity.NOMINAL
 
     @property
     def fault(self) -> bool:
-        """A failsafe or a fault: not a nominal event, nor a preflight check still waiting on the ground."""
-        return not self.nominal and not (self.from_phase == self.to_phase == "preflight")
+        """A failsafe acted, or a part of the daemon failed (not a notice such as a preflight check still waiting)."""
+        return self.severity >= Severity.FAILSAFE
 
 
 @dataclass

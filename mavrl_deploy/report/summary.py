@@ -34,8 +34,8 @@ def _first(events: list[Event], code: str) -> Event | None:
 
 
 def deciding_failsafe(events: list[Event]) -> Event | None:
-    """The first transition into a failsafe phase that is not the mission's own (hover_done -> land)."""
-    return next((e for e in events if e.is_transition and not e.nominal and e.to_phase in FAILSAFE_PHASES), None)
+    """The first failsafe transition (into brake, land, released or aborted for a failsafe's reason)."""
+    return next((e for e in events if e.is_transition and e.fault and e.to_phase in FAILSAFE_PHASES), None)
 
 
 def summarize(d: FlightData, radius_m: float = 0.0) -> Summary:
@@ -77,8 +77,9 @@ def summarize(d: FlightData, radius_m: float = 0.0) -> Summary:
         outcome, reason = "failsafe", f"{fs.code}: {fs.reason}"
     elif final_phase not in ("done", "released", "aborted"):
         outcome, reason = "incomplete", f"the log ends in phase {final_phase} (the process stopped before the flight ended)"
-    else:
-        outcome, reason = "ended", ev[-1].reason if ev else "no supervisor events in the log"
+    else:       # e.g. the operator's abort: the first transition that was not the mission's own says why
+        why = next((e for e in ev if e.is_transition and not e.nominal), ev[-1] if ev else None)
+        outcome, reason = "ended", f"{why.code}: {why.reason}" if why else "no supervisor events in the log"
     return Summary(outcome, reason, final_phase, goal.t_s - t0 if goal and takeoff else math.nan,
                    float(np.nanmax(t) - np.nanmin(t)) if np.isfinite(t).sum() > 1 else 0.0, path,
                    path / dur if dur and dur > 0 else math.nan, max_speed, closest, goal_d, failsafes)
