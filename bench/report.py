@@ -46,6 +46,10 @@ SECTIONS = (
     Section("policy_latency", "Policy tick (ONNX Runtime)", "python bench/policy_latency.py",
             "One policy step of the shipped model as the daemon runs it (the fused step.onnx on one thread), against "
             "the torch modules it was exported from, alternating in the same process."),
+    Section("live_view", "Live view (Foxglove WebSocket)", "python bench/live_view.py",
+            "The flight loop's tick in lockstep flights with `--live` on (a Foxglove client subscribed to every "
+            "channel) and off, alternating map by map in the same process; and the /tf record's encoding on the "
+            "log's writer thread, the official protobuf schema against the same transforms as JSON."),
     Section("mpc", "MPC solve", "python bench/mpc.py",
             "One real-time iteration of the MPC (compiled stage linearisation + HPIPM) per 100 Hz tick of the "
             "simulated quadrotor tracking a policy-like reference, on one core, against IPOPT (CasADi Opti) solving "
