@@ -50,7 +50,7 @@ def fly(cfg, world, out: Path, policy, mpc, live: bool) -> tuple[list[float], di
         stats = view.close() if view is not None else None
         if client is not None:
             client.close()
-    info = {"outcome_phase": f.result.phase.value, "live": live}
+    info = {"outcome": f.result.phase.value, "live": live}
     if stats is not None:
         info.update(published=stats.published, dropped=stats.dropped,
                     client_messages=sum(len(v) for v in client.messages.values()))
