@@ -22,6 +22,7 @@ DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
 QUEUE_LIMIT_MB = 32.0
 SERVER_NAME = "mavrl"
+CLOSE_DRAIN_S = 5.0                   # close() publishes what is still queued for at most this long
 
 
 class LiveViewError(RuntimeError):
@@ -104,7 +105,7 @@ class LiveView:
             with self._cv:
                 while not self._queue and not self._stop:
                     self._cv.wait()
-                if self._stop:
+                if not self._queue:          # stopped and drained
                     return
                 topic, t_ns, data = self._queue.popleft()
                 self._queued_bytes -= len(data)
@@ -122,10 +123,16 @@ class LiveView:
         return LiveStats(self._published, self._dropped, len(self._channels))
 
     def close(self) -> LiveStats:
+        """Stop taking messages, publish what is queued (at most CLOSE_DRAIN_S; the rest counts as dropped), stop."""
         with self._cv:
             self._stop = True
             self._cv.notify()
-        self._thread.join(timeout=5.0)
+        self._thread.join(timeout=CLOSE_DRAIN_S)
+        with self._cv:
+            self._dropped += len(self._queue)
+            self._queue.clear()
+            self._queued_bytes = 0
+            self._cv.notify()
         try:
             self._server.stop()
         except Exception:
