@@ -31,6 +31,8 @@ class IpoptReference:
             opti.subject_to(uk[4] >= 0)
             if k > 0:
                 opti.subject_to(problem.tilt(xk, uk) <= problem.tilt_bound)
+            # the torque-authority rows (problem.path rows 1..4) hold at every stage
+            opti.subject_to(opti.bounded(problem.path_lb[1:], problem.path(xk, uk)[1:], problem.path_ub[1:]))
         cost += 0.5 * ca.sumsqr(problem.terminal_residual(self._X[:, N], self._P[:, N]))
         opti.subject_to(self._X[:, 0] == self._x0)
         opti.minimize(cost)

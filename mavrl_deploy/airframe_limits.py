@@ -21,6 +21,9 @@ from mavrl_deploy.config import AirframeConfig
 from mavrl_deploy.thrust_curve import thrust_curve_coeffs
 
 GRAVITY_M_S2 = 9.80665
+# The share of the motors' headroom an MPC may plan roll and pitch with: the rest is for yaw and for what the
+# autopilot's rate loop adds on top of the first-order model (its integrator, its D term, a gain above 1/tau_w).
+PLANNED_AUTHORITY_SHARE = 0.7
 
 
 @dataclass(frozen=True)
@@ -77,3 +80,12 @@ def deliverable_rate_rad_s(airframe: AirframeConfig, rate_time_constant_s: float
     if rate_time_constant_s <= 0.0:
         return math.inf
     return 0.5 * hover_angular_accel_rad_s2(airframe) * rate_time_constant_s
+
+
+def rate_step_per_thrust(airframe: AirframeConfig, rate_time_constant_s: float) -> float:
+    """k such that a first-order rate loop of `rate_time_constant_s` may be asked for a roll plus pitch rate
+    step |d_roll| + |d_pitch| <= k min(T, T_max - T) (T mass-normalised, m/s^2) within the planned share of
+    the torque authority (rad/s per m/s^2)."""
+    auth = torque_authority(airframe)
+    return (PLANNED_AUTHORITY_SHARE * auth.per_headroom_roll_pitch_rad_s2_per_n * 0.25 * airframe.mass_kg
+            * rate_time_constant_s)

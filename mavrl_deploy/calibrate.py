@@ -387,6 +387,20 @@ def check_config(cfg: DroneConfig, train_hfov_deg: float = TRAIN_HFOV_DEG, valid
     if af.max_rate_rad_s < 1.0:
         out.append(_warn("airframe.max_rate_rad_s",
                          f"{af.max_rate_rad_s} rad/s makes tilting to brake slow (> 0.5 s to 30 deg)"))
+    from mavrl_deploy.airframe_limits import deliverable_rate_rad_s, hover_angular_accel_rad_s2
+
+    tau_w = cfg.mpc.rate_time_constant_s
+    try:
+        rate_ok = tau_w <= 0.0 or af.max_rate_rad_s <= deliverable_rate_rad_s(af, tau_w)
+    except ValueError:  # no monotonic thrust curve: reported above
+        rate_ok = True
+    if not rate_ok:
+        out.append(_err("airframe.max_rate_rad_s",
+                        f"{af.max_rate_rad_s} rad/s is more than the airframe can deliver: its motors give "
+                        f"{hover_angular_accel_rad_s2(af):.0f} rad/s^2 at hover (thrust, arm_length_m, inertia_kg_m2 or "
+                        f"max_angular_accel_rad_s2), and swinging the rate from +limit to -limit within the rate loop's "
+                        f"{tau_w} s (mpc.rate_time_constant_s) needs {2.0 * af.max_rate_rad_s / tau_w:.0f}: the motors "
+                        f"saturate and the vehicle sinks; set it to at most {deliverable_rate_rad_s(af, tau_w):.2f}"))
     if cfg.mpc.min_thrust_norm >= af.hover_thrust:
         out.append(_err("mpc.min_thrust_norm", f"{cfg.mpc.min_thrust_norm} is not below hover_thrust = "
                                                f"{af.hover_thrust}: the drone could not descend"))

@@ -222,8 +222,20 @@ def _keys(findings, level="error"):
 
 
 def test_check_shipped_files_have_no_errors():
-    for name in ("sim.toml", "example-5inch.toml"):
+    for name in ("sim.toml", "example-5inch.toml", "px4-sih.toml"):
         assert _keys(check_config(load_config(SIM_CONFIG_PATH.parent / name))) == set(), name
+
+
+def test_check_flags_a_rate_limit_the_motors_cannot_swing():
+    # PX4 SIH: 4 x 5 N motors on 0.2 m moment arms, 0.025 kg m^2: ~78 rad/s^2 at hover. MC_ROLLRATE_MAX's
+    # 3.84 rad/s swung within the MPC's 70 ms rate model needs ~110: an error naming the largest that fits.
+    cfg = load_config(SIM_CONFIG_PATH.parent / "px4-sih.toml")
+    bad = replace(cfg, airframe=replace(cfg.airframe, max_rate_rad_s=3.84))
+    found = [f for f in check_config(bad) if f.key == "airframe.max_rate_rad_s" and f.level == "error"]
+    assert len(found) == 1 and "78 rad/s^2" in found[0].message and "at most 2.7" in found[0].message
+    # A measured angular acceleration replaces the geometry's.
+    fast = replace(bad, airframe=replace(bad.airframe, max_angular_accel_rad_s2=200.0))
+    assert "airframe.max_rate_rad_s" not in _keys(check_config(fast))
 
 
 @pytest.mark.parametrize("table,changes,key", [

@@ -15,9 +15,14 @@ MPC bridges the two; here `AccelMpc` does, on the companion computer's CPU:
 - Cost (Gauss-Newton least squares): acceleration error against the reference rotated to world by the
   current heading; velocity error against the velocity that acceleration implies since the policy step it
   arrived with; yaw rate (psi_dot = (R21 w_y + R22 w_z) / cos^2(pitch)); roll/pitch rate effort; input slew
-  (c - T and w_cmd - w: thrust rate and angular acceleration through the lags); L1 + L2 on the tilt slack.
-- Constraints: thrust and rate bounds (hard), tilt (soft, `tilt_margin_deg` inside the airframe limit); the
-  reference itself is first clipped to what thrust and tilt allow (`shape_reference`).
+  (c - T and w_cmd - w: thrust rate and angular acceleration through the lags); the same angular acceleration
+  as a share of what the airframe's motors give at hover (`weight_authority`, `airframe_limits.py`); L1 + L2
+  on the tilt slack.
+- Constraints: thrust and rate bounds (hard), tilt (soft, `tilt_margin_deg` inside the airframe limit), torque
+  authority (hard, every stage: the roll plus pitch angular acceleration the rate loop will ask for stays
+  within a share of the motors' headroom around the planned thrust, from `[airframe]` thrust, arm length and
+  inertia or a measured max angular acceleration); the reference itself is first clipped to what thrust and
+  tilt allow (`shape_reference`).
 - Solver: multiple shooting on a grid whose first interval is short (`first_step_s`, the next 10 ms ticks)
   and whose later ones grow to fill `horizon_s` (RK4 with the lags solved exactly); one real-time-iteration
   SQP step per tick (Diehl's RTI: linearise at the previous solution shifted in time, solve one QP, apply the

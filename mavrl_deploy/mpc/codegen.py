@@ -55,7 +55,7 @@ def cache_problem(path: Path, what: str) -> str | None:
 # MpcConfig fields that only the Python side of a tick reads, and airframe fields the MPC does not use (the
 # thrust curve comes from hover_thrust and thrust_to_weight): changing them needs no new code.
 _RUNTIME_ONLY_FIELDS = frozenset({"solve_deadline_ms", "reference_period_s", "codegen", "fallback_attitude_gain_per_s"})
-_UNUSED_AIRFRAME_FIELDS = frozenset({"thrust_curve_quadratic", "inertia_kg_m2", "radius_m"})
+_UNUSED_AIRFRAME_FIELDS = frozenset({"thrust_curve_quadratic", "radius_m"})
 
 
 def problem_key(airframe: AirframeConfig, mpc: MpcConfig) -> str:

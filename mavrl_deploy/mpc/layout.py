@@ -16,8 +16,10 @@ NX, NU = 11, 5
 IX_V, IX_Q, IX_T, IX_W = slice(0, 3), slice(3, 7), 7, slice(8, 11)
 IP_AREF, IP_YR, IP_VREF, IP_DT = slice(0, 3), 3, slice(4, 7), 7
 NP = 8
+# Path constraint rows per stage: the tilt, then four torque-authority rows (problem.py).
+NG = 5
 # Bumped whenever the generated code would change for the same configuration (cache key).
-MODEL_VERSION = "rti-hpipm-4"
+MODEL_VERSION = "rti-hpipm-5"
 
 REASONS = ("ok", "reference_clipped", "bad_reference", "bad_state", "qp_failed", "non_finite_solution",
            "deadline", "error")

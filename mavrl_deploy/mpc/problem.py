@@ -7,8 +7,9 @@ import math
 
 import numpy as np
 
+from mavrl_deploy.airframe_limits import hover_angular_accel_rad_s2, rate_step_per_thrust
 from mavrl_deploy.config import AirframeConfig, MpcConfig
-from mavrl_deploy.mpc.layout import GRAVITY_M_S2, IP_AREF, IP_DT, IP_VREF, IP_YR, IX_Q, IX_T, IX_V, IX_W, NP, NU, NX
+from mavrl_deploy.mpc.layout import GRAVITY_M_S2, IP_AREF, IP_DT, IP_VREF, IP_YR, IX_Q, IX_T, IX_V, IX_W, NG, NP, NU, NX
 from mavrl_deploy.mpc.limits import mpc_limits
 
 log = logging.getLogger(__name__)
@@ -73,6 +74,13 @@ class MpcProblem:
         # qx^2 + qy^2 = sin^2(tilt / 2) = (1 - cos(tilt)) / 2 for an attitude q.
         self.tilt_bound = (1.0 - math.cos(lim.tilt_limit_rad)) / 2.0
         self.slack_l1 = mpc.weight_tilt_slack
+        # Rate change per unit of mass-normalised thrust headroom the motors allow (rad/s per m/s^2).
+        tau_rate_s = mpc.rate_time_constant_s if mpc.rate_time_constant_s > 0.0 else float(self.dt_grid[0])
+        self.authority_rate_per_thrust = rate_step_per_thrust(airframe, tau_rate_s)
+        k_t_max = self.authority_rate_per_thrust * lim.thrust_max_m_s2
+        # Path rows per stage: tilt, then the four authority rows (see __init__ below).
+        self.path_lb = np.array([-np.inf, -k_t_max, 0.0, -k_t_max, 0.0])
+        self.path_ub = np.array([self.tilt_bound, 0.0, k_t_max, 0.0, k_t_max])
         drag = ca.DM(lim.drag_per_s)
         g_vec = ca.DM([0.0, 0.0, GRAVITY_M_S2])
 
@@ -126,12 +134,25 @@ class MpcProblem:
             # angular acceleration; stage-local, so the QP keeps HPIPM's block structure.
             sw(mpc.weight_smooth) * (c - t0) / GRAVITY_M_S2,
             sw(mpc.weight_smooth) * (wc - w0),
+            # The same angular acceleration against the airframe's own: a small quad's motors give several times
+            # a large one's, so the plan's aggressiveness follows the torque authority.
+            sw(mpc.weight_authority) * (wc[0:2] - w0[0:2]) / (tau_rate_s * hover_angular_accel_rad_s2(airframe)),
             sw(mpc.weight_tilt_slack) * u[4],
         )
         tilt = q0[1] ** 2 + q0[2] ** 2 - u[4]
+        # Torque authority: the rate loop asks for (w_cmd - w) / tau_w of angular acceleration, and a roll plus a
+        # pitch demand share the same motors (|roll| + |pitch| <= headroom: the diamond |dx + dy|, |dx - dy|).
+        # The motors' headroom around the thrust T is min(T, T_max - T) in mass-normalised units, so each
+        # combination s obeys |s| <= k T and |s| <= k (T_max - T): the rows s - k T in [-k T_max, 0] and
+        # s + k T in [0, k T_max] (linear, so exact in the QP). Airframe_limits.py derives k.
+        k_auth = self.authority_rate_per_thrust
+        d_rate = wc[0:2] - w0[0:2]
+        s1, s2 = d_rate[0] + d_rate[1], d_rate[0] - d_rate[1]
+        path = ca.vertcat(tilt, s1 - k_auth * t0, s1 + k_auth * t0, s2 - k_auth * t0, s2 + k_auth * t0)
         self.stage_residual = ca.Function("mpc_stage_residual", [x, u, p], [r_stage])
         self.terminal_residual = ca.Function("mpc_terminal_residual", [x, p], [track])
         self.tilt = ca.Function("mpc_tilt", [x, u], [tilt])
+        self.path = ca.Function("mpc_path", [x, u], [path])
         self.accel = ca.Function("mpc_accel", [x], [a0])
         self.yaw_rate = ca.Function("mpc_yaw_rate", [x], [yaw_rate])
 
@@ -143,7 +164,7 @@ class MpcProblem:
         lin[NX + 4] = self.slack_l1
         self.stage_data = ca.Function(
             "mpc_stage_data", [x, u, xn, p],
-            [jac.T @ jac + reg, jac.T @ r_stage + lin, x_next - xn, ca.jacobian(x_next, xu), tilt, ca.jacobian(tilt, xu)])
+            [jac.T @ jac + reg, jac.T @ r_stage + lin, x_next - xn, ca.jacobian(x_next, xu), path, ca.jacobian(path, xu)])
         jac_n = ca.jacobian(track, x)
         self.terminal_data = ca.Function("mpc_terminal_data", [x, p], [jac_n.T @ jac_n + 1e-8 * ca.DM.eye(NX), jac_n.T @ track])
 
@@ -159,9 +180,9 @@ class MpcProblem:
     def build_rti(self):
         """One RTI step as an MX function (X, U, P) -> (X_new, U_new, ...), with the QP solver inside.
 
-        Variables are ordered [x0 u0 x1 u1 ... xN] and constraints [gap0 tilt0 gap1 tilt1 ...], the layout
-        HPIPM's CasADi interface requires (its documentation). x0 is fixed through its bounds; the caller puts
-        the measured state in X[:, 0].
+        Variables are ordered [x0 u0 x1 u1 ... xN] and constraints [gap0 path0 gap1 path1 ...] (path: the tilt
+        and the torque-authority rows), the layout HPIPM's CasADi interface requires (its documentation). x0 is
+        fixed through its bounds; the caller puts the measured state in X[:, 0].
         """
         ca = import_casadi()
         N, nxu = self.N, NX + NU
@@ -177,11 +198,11 @@ class MpcProblem:
         hess = ca.diagcat(*h_blocks, h_n)
         grad = ca.vertcat(ca.vec(g_all), g_n)
         a_stages = ca.diagcat(*[ca.vertcat(ab_blocks[k], dtilt_blocks[k]) for k in range(N)])
-        minus_eye = ca.DM(N * (NX + 1), N * nxu + NX)
+        minus_eye = ca.DM(N * (NX + NG), N * nxu + NX)
         for k in range(N):
             for i in range(NX):
-                minus_eye[k * (NX + 1) + i, (k + 1) * nxu + i] = -1.0
-        a_mat = ca.horzcat(a_stages, ca.MX(N * (NX + 1), NX)) + minus_eye
+                minus_eye[k * (NX + NG) + i, (k + 1) * nxu + i] = -1.0
+        a_mat = ca.horzcat(a_stages, ca.MX(N * (NX + NG), NX)) + minus_eye
         w = ca.vertcat(ca.vec(ca.vertcat(X[:, :N], U)), X[:, N])
         lb_rest = np.concatenate([np.r_[self.u_lb, np.full(NX, -np.inf)]] * N)[:-NX]
         ub_rest = np.concatenate([np.r_[self.u_ub, np.full(NX, np.inf)]] * N)[:-NX]
@@ -189,9 +210,12 @@ class MpcProblem:
         ub_rest = np.r_[ub_rest, np.full(NX, np.inf)]
         lbx = ca.vertcat(ca.DM.zeros(NX), ca.DM(lb_rest) - w[NX:])
         ubx = ca.vertcat(ca.DM.zeros(NX), ca.DM(ub_rest) - w[NX:])
-        tilt_ub = ca.DM(np.r_[np.inf, np.full(N - 1, self.tilt_bound)].reshape(1, N))
-        lba = ca.vec(ca.vertcat(-gap_all, -np.inf * ca.DM.ones(1, N)))
-        uba = ca.vec(ca.vertcat(-gap_all, tilt_ub - tilt_all))
+        # The tilt row is soft from stage 1 on (stage 0's attitude is measured); the authority rows hold at every stage.
+        path_lb = np.tile(self.path_lb.reshape(NG, 1), (1, N))
+        path_ub = np.tile(self.path_ub.reshape(NG, 1), (1, N))
+        path_ub[0, 0] = np.inf
+        lba = ca.vec(ca.vertcat(-gap_all, ca.DM(path_lb) - tilt_all))
+        uba = ca.vec(ca.vertcat(-gap_all, ca.DM(path_ub) - tilt_all))
         qp = self._qp_solver(hess.sparsity(), a_mat.sparsity())
         sol = qp(h=hess, g=grad, a=a_mat, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         w_new = w + sol["x"]
@@ -212,6 +236,6 @@ class MpcProblem:
         # (measured: 0.55 vs 0.85 ms per compiled step on this problem). iter_max 30 (default 15): the rare
         # hard tick (after fallback ticks, far from the warm start) converges instead of failing; easy
         # ticks stop after ~5 iterations either way.
-        opts = {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [1] * N + [0],
+        opts = {"N": N, "nx": [NX] * (N + 1), "nu": [NU] * N + [0], "ng": [NG] * N + [0],
                 "hpipm": {"mode": "speed_abs", "mu0": 100.0, "iter_max": 30}, "error_on_fail": True}
         return ca.conic("mavrl_mpc_qp", "hpipm", {"h": h_sp, "a": a_sp}, opts)
