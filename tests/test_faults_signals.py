@@ -26,6 +26,7 @@ from test_faults_harness import build_models, mission_goal, report, small_config
 
 from mavrl_deploy.config import PACKAGE_ROOT
 from mavrl_deploy.flightlog.reader import FlightLogReader
+from mavrl_deploy.outcome import EXIT_SIGNAL
 
 pytestmark = pytest.mark.integration
 AVOID_BEFORE_SIGNAL_S = 1.5
@@ -122,7 +123,9 @@ def test_sigkill_mid_flight_the_autopilot_failsafe_holds_and_the_log_reads_to_th
 @pytest.mark.slow
 def test_sigterm_mid_flight_lands_disarms_and_closes_the_log(flight_models, tmp_path):
     out, rc, ap, t_sig, samples, log_dir, t_kill, cfg = fly_until_avoid(flight_models, tmp_path, signal.SIGTERM)
-    assert rc == 0 and "ended in done" in out, out
+    # landed and disarmed by the signal: its own exit status (mavrl_deploy/outcome.py), not an arrival's 0
+    assert rc == EXIT_SIGNAL and "ended in done" in out, out
+    assert "outcome landed by signal: SIGTERM" in out, out
     assert ap.crash is None and not ap.armed and ap.state.pos_enu_m[2] < 0.05
     landed = [t for t, armed, p, v, m, f in samples if not armed and p[2] < 0.05]
     assert landed, samples[-1]

@@ -21,6 +21,7 @@ from test_flight import build_models, mission_goal, small_config
 
 from mavrl_deploy.config import PACKAGE_ROOT
 from mavrl_deploy.mavlink.link import MavlinkLink
+from mavrl_deploy.outcome import EXIT_SIGNAL
 
 pytestmark = pytest.mark.integration
 WATCHDOG_USEC = 200_000          # WatchdogSec=0.2 s -> the daemon pings every 0.1 s (half, systemd's advice)
@@ -172,7 +173,7 @@ def test_fly_daemon_notifies_and_lands_on_sigterm(flight_models, sim_server, tmp
         if proc.poll() is None:
             proc.kill()
         listener.close()
-    assert proc.returncode == 0, out            # landed and disarmed after the SIGTERM
+    assert proc.returncode == EXIT_SIGNAL, out  # landed and disarmed after the SIGTERM (SuccessExitStatus=3)
     assert "ended in done" in out
     msgs = [m for _, m in listener.messages]
     assert "READY=1" in msgs and msgs[-1] == "STOPPING=1"

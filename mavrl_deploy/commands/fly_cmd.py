@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from mavrl_deploy.commands.argtypes import finite_float
+from mavrl_deploy.outcome import EXIT_CODES_HELP
 from mavrl_deploy.viz.live import add_live_arguments
 
 DESCRIPTION = """\
@@ -27,15 +28,19 @@ frame), hover, land. Every failsafe of mavrl_deploy/safety.py applies. The camer
 Under systemd (Type=notify) it sends READY=1, WATCHDOG=1 from the control loop and STATUS lines.
 After the flight (log closed) it writes the report beside the log (`mavrl log report`: LOG.html).
 SIGTERM or Ctrl-C: land if flying (give up if still on the ground), close the log, exit; a second Ctrl-C
-stops commanding at once (the autopilot's offboard-loss failsafe takes over). Exit status 0 = landed
-and disarmed (start = "pilot": stopped by the signal while waiting), 1 = the mission ended otherwise
-(released to the autopilot, aborted, error).
+stops commanding at once (the autopilot's offboard-loss failsafe takes over). The last line names the
+outcome (arrived, aborted and why, landed by signal, released to the pilot) and the exit status its class
+(below; mavrl_deploy/outcome.py, docs/faults.md); start = "pilot" stopped by the signal while waiting is 0.
+
+The goal and the altitude are in the autopilot's local frame (PX4 LOCAL_POSITION_NED turned to ENU: origin where
+its estimator started, usually the take-off point; U = height above that origin).
 """
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fly", help="fly a mission with the flight daemon (hardware or any MAVLink endpoint)",
-                       description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog=EXIT_CODES_HELP)
     p.add_argument("--config", required=True, metavar="FILE", help="the drone's calibration file (TOML)")
     p.add_argument("--goal", nargs=3, type=finite_float, metavar=("E", "N", "U"), default=None,
                    help="goal in the autopilot's local ENU frame, metres (U = altitude above the local origin); "
@@ -87,6 +92,7 @@ def _run(args: argparse.Namespace) -> int:
     from mavrl_deploy.model_fit import check_model_fits_config
     from mavrl_deploy.model_location import describe_model, model_dir_for, model_metadata
     from mavrl_deploy.mpc.controller import AccelMpc
+    from mavrl_deploy.outcome import classify
     from mavrl_deploy.policy import OnnxPolicy
     from mavrl_deploy.records import Phase
     from mavrl_deploy.report.metadata import flight_metadata
@@ -182,5 +188,9 @@ def _run(args: argparse.Namespace) -> int:
     st = result.stats
     print(f"mavrl fly: ended in {result.phase.value}; tick p50 {st.tick_ms_p50:.2f} ms, p99 {st.tick_ms_p99:.2f} ms, "
           f"overruns {st.overruns}, MPC fallbacks {st.mpc_fallbacks}; log {log_path}", flush=True)
-    waited = cfg.flight.start == "pilot" and result.phase == Phase.ABORTED and signals["n"] > 0
-    return 0 if result.phase == Phase.DONE or waited else 1
+    if cfg.flight.start == "pilot" and result.phase == Phase.ABORTED and signals["n"] > 0:
+        print("mavrl fly: outcome stopped by signal while waiting for the pilot", flush=True)
+        return 0
+    outcome = classify(result.phase, result.events)
+    print(outcome.line(), flush=True)
+    return outcome.exit_code
