@@ -32,6 +32,12 @@ from mavrl_deploy.records import CameraIntrinsics
 GRAVITY_M_S2 = 9.80665
 QUAD_MIN_SPAN = 0.1          # thrust span (5th..95th percentile) needed before a curvature is believed
 MIN_SAMPLES = 50
+# The fit reads only attitude-controlled flight: telemetry inside a run of sent rate/attitude setpoints with
+# thrust above FIT_MIN_THRUST (pre-arm and idle setpoints carry 0), no gap longer than SEGMENT_GAP_S, from
+# SETTLE_S after the run began (the autopilot's position control, take-off or brake, hands over a moving vehicle).
+FIT_MIN_THRUST = 0.05
+SEGMENT_GAP_S = 0.25
+SETTLE_S = 0.5
 # The policy's action scale (paper §III): ax, ay, az (m/s^2), yaw rate (rad/s).
 ACT_MAX = (4.0, 4.0, 1.0, 0.6)
 TRAIN_HFOV_DEG = 70.0
@@ -134,6 +140,12 @@ class HoverSamples:
     vel_up_m_s: np.ndarray
     cos_tilt: np.ndarray
 
+    @property
+    def seconds(self) -> float:
+        """Flight time the samples cover (gaps over 0.1 s, where samples were left out, do not count)."""
+        dt = np.diff(np.asarray(self.t_s, dtype=float))
+        return float(np.sum(dt[(dt > 0.0) & (dt <= 0.1)]))
+
 
 @dataclass(frozen=True)
 class HoverFit:
@@ -150,12 +162,38 @@ class HoverFit:
     n_samples: int
     thrust_range: tuple[float, float]   # 5th and 95th percentile of the flown thrust
     b_tstat: float               # b / its standard error in the quadratic fit
+    seconds_used: float = math.nan   # attitude-controlled airborne flight the samples cover
 
     def describe(self) -> str:
         return (f"hover_thrust={self.hover_thrust:.4f} model={self.model} a={self.a:.4f} b={self.b:.4f} "
                 f"thrust_to_weight={self.thrust_to_weight:.3f} thrust_curve_quadratic={self.thrust_curve_quadratic:.3f} "
                 f"drag_z_per_s={self.drag_z_per_s:.3f} residual_rms_m_s2={self.residual_rms_m_s2:.4f} "
-                f"n={self.n_samples} thrust_range={self.thrust_range[0]:.3f}..{self.thrust_range[1]:.3f}")
+                f"n={self.n_samples} seconds_used={self.seconds_used:.1f} "
+                f"thrust_range={self.thrust_range[0]:.3f}..{self.thrust_range[1]:.3f}")
+
+
+def attitude_controlled(t_query_s: np.ndarray, t_sp_s: np.ndarray, mpc_kind: np.ndarray, thrust_norm: np.ndarray,
+                        settle_s: float = SETTLE_S, gap_s: float = SEGMENT_GAP_S) -> np.ndarray:
+    """Which query times lie in attitude-controlled flight: inside a run of consecutive sent setpoints that are all
+    rate/attitude commands (`mpc_kind`) with thrust above FIT_MIN_THRUST and no gap over gap_s, at least settle_s
+    after the run began and no later than its last setpoint. Any other setpoint (a position setpoint of the take-off
+    or a brake, a zero-thrust pre-arm one) ends a run."""
+    order = np.argsort(t_sp_s, kind="stable")
+    t = np.asarray(t_sp_s, dtype=float)[order]
+    good = np.asarray(mpc_kind, dtype=bool)[order] & (np.asarray(thrust_norm, dtype=float)[order] > FIT_MIN_THRUST)
+    tq = np.asarray(t_query_s, dtype=float)
+    out = np.zeros(len(tq), dtype=bool)
+    i, n = 0, len(t)
+    while i < n:
+        if not good[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and good[j + 1] and t[j + 1] - t[j] <= gap_s:
+            j += 1
+        out |= (tq >= t[i] + settle_s) & (tq <= t[j])
+        i = j + 1
+    return out
 
 
 def lagged_command(t_cmd_s: np.ndarray, u_cmd: np.ndarray, t_query_s: np.ndarray, tau_s: float) -> np.ndarray:
@@ -183,12 +221,20 @@ def hover_samples_from_log(path: str | Path, motor_time_constant_s: float = 0.03
     from mavrl_deploy.flightlog.reader import FlightLogReader
 
     t_cmd, u_cmd, tm = [], [], []
+    t_any, mpc_any, u_any = [], [], []     # every sent setpoint, for the attitude-controlled runs
     with FlightLogReader(path) as reader:
         for m in reader.messages(["/setpoint", "/telemetry"]):
             p = m.payload
             if m.topic == "/setpoint":
-                if p.get("kind") in MPC_SETPOINT_KINDS and p.get("sent", True) and p.get("thrust_norm") is not None:
-                    t_cmd.append(float(p["t_s"] if p.get("t_s") is not None else m.publish_time_s))
+                if not p.get("sent", True):
+                    continue
+                t_sp = float(p["t_s"] if p.get("t_s") is not None else m.publish_time_s)
+                is_mpc = p.get("kind") in MPC_SETPOINT_KINDS and p.get("thrust_norm") is not None
+                t_any.append(t_sp)
+                mpc_any.append(is_mpc)
+                u_any.append(float(p["thrust_norm"]) if is_mpc else 0.0)
+                if is_mpc:
+                    t_cmd.append(t_sp)
                     u_cmd.append(float(p["thrust_norm"]))
             else:
                 try:
@@ -221,10 +267,12 @@ def hover_samples_from_log(path: str | Path, motor_time_constant_s: float = 0.03
         airborne = landed == "IN_AIR"
     else:
         airborne = z > np.nanmin(z) + 0.3
-    in_cmd = (t >= min(t_cmd)) & (t <= max(t_cmd))
+    in_cmd = attitude_controlled(t, np.array(t_any), np.array(mpc_any), np.array(u_any),
+                                 settle_s=max(SETTLE_S, 5.0 * motor_time_constant_s))
     ok = airborne & in_cmd & np.isfinite(acc) & np.isfinite(vz) & (cos_tilt > math.cos(math.radians(60.0)))
     if ok.sum() < MIN_SAMPLES:
-        raise CalibrationError(f"{path}: {int(ok.sum())} airborne samples with thrust commands; expected at least "
+        raise CalibrationError(f"{path}: {int(ok.sum())} airborne samples in attitude-controlled flight (rate or "
+                               f"attitude setpoints with thrust, settled {SETTLE_S} s); expected at least "
                                f"{MIN_SAMPLES} (a hover of a few seconds)")
     u = lagged_command(np.array(t_cmd), np.array(u_cmd), t[ok], motor_time_constant_s)
     return HoverSamples(t[ok], u, acc[ok], vz[ok], cos_tilt[ok])
@@ -270,7 +318,7 @@ def fit_hover_thrust(s: HoverSamples) -> HoverFit:
         model = "linear"
     ttw = a + b
     return HoverFit(float(hover), model, float(a), float(b), float(-c), float(ttw),
-                    float(b / ttw) if ttw > 0 else math.nan, rms * GRAVITY_M_S2, n, (lo, hi), tstat)
+                    float(b / ttw) if ttw > 0 else math.nan, rms * GRAVITY_M_S2, n, (lo, hi), tstat, s.seconds)
 
 
 def plot_hover_fit(s: HoverSamples, fit: HoverFit, path: str | Path) -> Path:

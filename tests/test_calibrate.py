@@ -314,3 +314,22 @@ def test_calibrate_camera_from_software_device(tmp_path, capsys):
     assert "matches the device" in capsys.readouterr().out
     assert camera_command(None, None, False, find_devices=lambda: [cam.dev]) == 0   # no file: print the table
     assert "fx_px = 421.75" in capsys.readouterr().out
+
+
+def test_attitude_controlled_runs_leave_out_position_control_and_idle_setpoints():
+    from mavrl_deploy.calibrate import attitude_controlled
+
+    # 0-1 s pre-arm zero thrust, 1-3 s position setpoints (take-off), 3-6 s attitude at 0.5, 6-7 s position
+    # (a brake), 7-9 s attitude again, then nothing.
+    t = np.arange(0.0, 9.0, 0.01)
+    mpc = ~(((t >= 1.0) & (t < 3.0)) | ((t >= 6.0) & (t < 7.0)))
+    thrust = np.where(t < 1.0, 0.0, 0.5)
+    q = np.array([0.5, 2.0, 3.2, 3.6, 5.9, 6.2, 7.2, 7.6, 8.9, 9.5])
+    keep = attitude_controlled(q, t, mpc, thrust, settle_s=0.5)
+    assert keep.tolist() == [False, False, False, True, True, False, False, True, True, False]
+
+
+def test_hover_fit_says_how_many_seconds_it_used(sim_log):
+    fit = fit_hover_thrust(hover_samples_from_log(sim_log, 0.03))
+    assert 10.0 < fit.seconds_used < 60.0
+    assert f"seconds_used={fit.seconds_used:.1f}" in fit.describe()
