@@ -113,4 +113,4 @@ def test_sih_airframe_sinks_with_px4_rate_limits_and_arrives_with_the_shipped_on
     assert m_old.saturated_fraction > 0.4, m_old.describe()
     s_new, m_new = _fly_sih(sih, 7000, tmp_path)
     assert s_new.outcome == "arrived", (s_new.outcome, s_new.events)
-    assert m_new.saturated_fraction < 0.5 * m_old.saturated_fraction, (m_new.describe(), m_old.describe())
+    assert m_new.saturated_fraction < 0.2, (m_new.describe(), m_old.describe())
