@@ -2,7 +2,7 @@
 
 The slow test flies the shipped model on PX4 SIH's airframe (calibration/px4-sih.toml) in lockstep: with the
 limits a PX4 user starts from (MC_ROLLRATE_MAX's 3.84 rad/s, no authority weight in the MPC) the motors are
-pinned for a large share of the flight and the vehicle hits the ground or an obstacle; with the shipped file the
+pinned for a large share of the flight and the vehicle sinks into the geofence floor, the ground or an obstacle; with the shipped file the
 same map is flown to the goal with the motors pinned far less often.
 """
 
@@ -109,7 +109,8 @@ def test_sih_airframe_sinks_with_px4_rate_limits_and_arrives_with_the_shipped_on
     old = dataclasses.replace(sih, airframe=dataclasses.replace(sih.airframe, max_rate_rad_s=3.84),
                               mpc=dataclasses.replace(sih.mpc, weight_authority=0.0))
     s_old, m_old = _fly_sih(old, 7000, tmp_path)
-    assert s_old.outcome in ("crashed", "collision"), s_old.outcome
+    # the sink: into the geofence floor (the supervisor lands), the ground or an obstacle
+    assert s_old.outcome in ("failsafe:geofence", "crashed", "collision"), s_old.outcome
     assert m_old.saturated_fraction > 0.4, m_old.describe()
     s_new, m_new = _fly_sih(sih, 7000, tmp_path)
     assert s_new.outcome == "arrived", (s_new.outcome, s_new.events)
