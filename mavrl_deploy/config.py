@@ -246,8 +246,9 @@ class MpcConfig:
     weight_rate: float = spec(0.1, 0.0, 1e4, "body-rate effort")
     weight_smooth: float = spec(0.1, 0.0, 1e4, "input slew: thrust rate and angular acceleration (command minus "
                                 "the lagged state)")
-    weight_authority: float = spec(30.0, 0.0, 1e4, "roll/pitch angular acceleration as a share of what the airframe's "
-                                   "motors give at hover (airframe_limits.py): keeps the plan inside the torque authority")
+    weight_authority: float = spec(0.0, 0.0, 1e4, "roll/pitch angular acceleration as a share of what the airframe's "
+                                   "motors give at hover (airframe_limits.py): keeps the plan well inside a small torque "
+                                   "authority (calibration/px4-sih.toml: 100); 0 = only the hard authority rows")
     weight_tilt_slack: float = spec(1e4, 1.0, 1e8, "penalty (L1 and L2) on exceeding the tilt limit (soft constraint)")
     min_thrust_norm: float = spec(0.1, 0.0, 0.5, "lowest thrust command, keeps attitude authority (PX4 MPC_THR_MIN 0.12)")
     tilt_margin_deg: float = spec(3.0, 0.0, 20.0, "plan this far inside airframe.max_tilt_deg (inner-loop overshoot)")

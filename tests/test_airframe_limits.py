@@ -2,8 +2,8 @@
 
 The slow test flies the shipped model on PX4 SIH's airframe (calibration/px4-sih.toml) in lockstep: with the
 limits a PX4 user starts from (MC_ROLLRATE_MAX's 3.84 rad/s, no authority weight in the MPC) the motors are
-pinned for a large share of the flight and the vehicle sinks into the geofence floor, the ground or an obstacle; with the shipped file the
-same map is flown to the goal with the motors pinned far less often.
+pinned for a large share of the flight and the vehicle sinks into the geofence floor, the ground or an
+obstacle; with the shipped file the same map is flown to the goal with the motors pinned under 20 % of the time.
 """
 
 from __future__ import annotations
