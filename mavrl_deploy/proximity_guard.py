@@ -190,11 +190,12 @@ def missing_ground_distance_m(ground_enu_m: np.ndarray, missing: np.ndarray, pos
 
 
 def window_missing_fraction(fp: FramePoints, dir_xy: np.ndarray) -> float:
-    """The no-data share of the frame's rays within WINDOW_HALF_ANGLE_DEG of the horizontal flight direction."""
+    """The no-data share of the frame's rays within WINDOW_HALF_ANGLE_DEG of the horizontal flight direction; 1 when
+    the camera does not look that way at all (flying sideways or back: nothing there is known now)."""
     cos_lim = math.cos(math.radians(WINDOW_HALF_ANGLE_DEG))
     inside = fp.rays_enu[:, 0] * dir_xy[0] + fp.rays_enu[:, 1] * dir_xy[1] >= cos_lim
     n = int(np.count_nonzero(inside))
-    return float(np.count_nonzero(fp.ray_missing[inside])) / n if n else 0.0
+    return float(np.count_nonzero(fp.ray_missing[inside])) / n if n else 1.0
 
 
 class ProximityGuard:

@@ -147,3 +147,15 @@ def test_approaching_a_textureless_wall_keeps_it_where_it_was_found_when_it_hide
         v = g.check(pos, [2.0, 0.0, 0.0])
         assert v.kind == "unknown" and abs(v.distance_m - (7.9 - x)) < 0.6, (x, v)
     assert g.check(pos, [4.0, 0.0, 0.0]).brake is not None            # 2.4 m ahead: 4 m/s cannot stop in time
+
+
+def test_flying_where_the_camera_does_not_look_keeps_the_points_seen_a_moment_ago():
+    """Facing east past a pole field, the vehicle slides north: the camera sees nothing that way, so the poles seen
+    ahead-left a moment ago are what the guard has (a direction out of view counts as no data)."""
+    g = ProximityGuard(P)
+    poles = world(cylinders=[(1.5, y, 0.03, 6.0) for y in (0.8, 1.6, 2.4)])
+    d, cam, q = render(poles)
+    g.on_frame(d, K, cam, q, 0.0)
+    g.on_frame(*render(world())[0:1], K, cam, q, 0.1)                 # the next frame: the poles out of view
+    north = g.check(np.array([1.5, 0.0, 2.5]), [0.0, 2.0, 0.0])
+    assert north.kind == "memory" and north.distance_m == pytest.approx(0.8, abs=0.1) and north.brake is not None
