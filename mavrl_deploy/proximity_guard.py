@@ -36,7 +36,7 @@ from mavrl_deploy.frames import quat_to_matrix
 # About this many pixels of a frame are looked at (the stride follows from the frame's size).
 SAMPLE_PIXELS = 3000
 # Below this commanded speed there is no flight direction to guard.
-MIN_SPEED_M_S = 0.3
+MIN_SPEED_M_S = 0.15
 # The unknown-region rule needs at least this many expected-ground samples in the corridor beyond its distance.
 MIN_GROUND_SAMPLES = 6
 # Faster than the cap by more than this (m/s): braking along the direction is not enough, the supervisor brakes.

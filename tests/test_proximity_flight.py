@@ -31,9 +31,10 @@ def _world(cylinders=(), boxes=()) -> World:
 
 
 def pole_field() -> World:
-    """Staggered rows of 6 cm poles 6-9 m ahead, 0.6 m apart: no straight way through for a 0.2 m airframe."""
+    """Staggered rows of 6 cm poles 6-9 m ahead, 0.6 m apart, 24 m wide: no straight way through for a 0.2 m
+    airframe, and no way round within the flight."""
     poles = [(x, y + (0.3 if k % 2 else 0.0), 0.03, 6.0) for k, x in enumerate(np.arange(6.0, 9.01, 0.5))
-             for y in np.arange(-6.0, 6.01, 0.6)]
+             for y in np.arange(-12.0, 12.01, 0.6)]
     return _world(cylinders=poles)
 
 

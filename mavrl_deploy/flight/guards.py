@@ -53,9 +53,9 @@ class DepthGuard:
 
 class ProximityWatch:
     """The proximity guard in the loop (proximity_guard.py, `safety.proximity_guard`): every new frame with the
-    camera's pose at its exposure, then per tick the verdict along the commanded velocity (the estimate's plus
-    the action's acceleration over one policy period). `capping` is true while a spell of capping lasts (it
-    ends after CAP_SPELL_END_S uncapped), so the loop notes each spell once."""
+    camera's pose at its exposure, then per tick the stricter verdict of the commanded velocity (the estimate's
+    plus the action's acceleration over one policy period) and the velocity itself. `capping` is true while a
+    spell of capping lasts (it ends after CAP_SPELL_END_S uncapped), so the loop notes each spell once."""
 
     CAP_SPELL_END_S = 0.5
 
@@ -86,12 +86,20 @@ class ProximityWatch:
         if not self.enabled or est is None:
             self.verdict = None
             return None
-        v = np.array(est.vel_enu_m_s, dtype=float)
+        v_est = np.array(est.vel_enu_m_s, dtype=float)
+        v = v_est.copy()
+        verdict = None
         if action is not None:
             c, s = math.cos(est.yaw_enu_rad), math.sin(est.yaw_enu_rad)
             a = action.accel_heading_m_s2
             v[:2] += np.array([c * a[0] - s * a[1], s * a[0] + c * a[1]]) * self.period_s
-        self.verdict = self.guard.check(est.pos_enu_m, v)
+            verdict = self.guard.check(est.pos_enu_m, v)
+        # the motion itself too (the commanded one leads it; a brake or a drift does not follow it): the stricter
+        moving = self.guard.check(est.pos_enu_m, v_est)
+        if verdict is None or (moving.brake is not None and verdict.brake is None) or \
+                (verdict.brake is None and moving.speed_m_s - moving.limit_m_s > verdict.speed_m_s - verdict.limit_m_s):
+            verdict = moving
+        self.verdict = verdict
         if self.verdict.capped:
             self.caps += 1
             self._last_cap_s = now
