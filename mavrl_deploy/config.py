@@ -205,6 +205,9 @@ class SafetyConfig:
     takeoff_timeout_s: float = spec(30.0, 2.0, 300.0, "land if the mission altitude is not reached within this")
     takeoff_tolerance_m: float = spec(0.3, 0.05, 5.0, "altitude error that ends the take-off")
     brake_speed_m_s: float = spec(0.3, 0.05, 5.0, "horizontal speed below which braking has stopped the drone")
+    estimator_reset_brake_m: float = spec(0.5, 0.0, 100.0, "an EKF reset that moves the local position less than "
+                                          "this (EKF2's in-flight heading reset: centimetres) moves the goal and is "
+                                          "logged, but does not brake; 0 = brake on every reset")
     brake_recover_s: float = spec(1.0, 0.1, 30.0, "a cleared fault must stay cleared this long to resume avoiding")
     brake_timeout_s: float = spec(10.0, 1.0, 300.0, "land if a braking fault lasts longer than this")
     hover_s: float = spec(2.0, 0.0, 60.0, "hover at the goal this long before landing")

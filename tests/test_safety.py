@@ -810,3 +810,20 @@ def test_brake_and_hold_directives_carry_the_floor_and_the_policy_probe():
     origin = h.sup.origin_enu_m
     assert out.directive.floor_enu_m == pytest.approx(origin[2] + SAFETY.geofence_min_alt_m + FLOOR_MARGIN_M)
     assert out.directive.probe_policy, "braking from a depth fault in avoid: the policy is stepped on"
+
+
+def test_heading_only_estimator_reset_moves_the_goal_without_braking():
+    # EKF2's in-flight heading reset: reset counter +1, the position moved by centimetres.
+    h = Harness()
+    h.to_avoid()
+    h.step()
+    inp = replace(h.w.inputs(), frame_shift_enu_m=np.array([0.12, -0.05, 0.02]))
+    out = h.sup.step(inp)
+    assert out.phase == Phase.AVOID and out.directive.action == Action.POLICY
+    np.testing.assert_allclose(h.sup.goal_enu_m, np.asarray(GOAL) + [0.12, -0.05, 0.02])
+    notes = [e for e in h.sup.events if e.code == "estimator_reset"]
+    assert notes and not notes[-1].is_transition and "no brake" in notes[-1].reason
+    # A real frame jump still brakes.
+    inp = replace(h.w.inputs(), frame_shift_enu_m=np.array([3.0, 0.0, 0.0]))
+    assert h.sup.step(inp).phase == Phase.BRAKE
+    assert h.codes()[-1] == "estimator_reset"
