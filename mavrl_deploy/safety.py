@@ -446,14 +446,11 @@ class Supervisor(PilotGoals):
             p = getattr(self, name)
             if p is not None:
                 setattr(self, name, frozen_array(p + d))
-        self._frame_reset = (f"the autopilot's position estimate jumped by {np.round(d, 2).tolist()} m "
-                             f"({float(np.linalg.norm(d)):.2f} m, an EKF reset); goal, fence origin and hold points "
-                             "moved with it")
-        small = float(np.linalg.norm(d)) < self.safety.estimator_reset_brake_m
-        if small or self.phase in (Phase.PREFLIGHT, Phase.ARM, Phase.LAND) or self.phase in TERMINAL:
-            # A heading-only reset moves the position by centimetres: the state flown on is still good.
-            note = "; under safety.estimator_reset_brake_m, no brake" if small else ""
-            self._event(self.phase, EventCode.ESTIMATOR_RESET, self._frame_reset + note)
+        self._frame_reset = (f"the autopilot's position estimate jumped by {np.round(d, 2).tolist()} m ({np.linalg.norm(d):.2f}"
+                             " m, an EKF reset); goal, fence origin and hold points moved with it")
+        small = float(np.linalg.norm(d)) < self.safety.estimator_reset_brake_m   # a heading-only reset: cm
+        if small or self.phase in (Phase.PREFLIGHT, Phase.ARM, Phase.LAND, *TERMINAL):
+            self._event(self.phase, EventCode.ESTIMATOR_RESET, self._frame_reset + ("; small, no brake" * small))
             self._frame_reset = None
 
     def _faults(self, inp: SupervisorInputs, phase: Phase) -> list[tuple[EventCode, str]]:
