@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from mavrl_deploy.records import EventCode
+
 EXIT_ARRIVED, EXIT_ERROR, EXIT_ABORTED, EXIT_SIGNAL, EXIT_RELEASED = 0, 1, 2, 3, 4
 SIGNAL_NAMES = ("SIGTERM", "SIGINT")
 
@@ -52,7 +54,7 @@ def classify(final_phase, events) -> FlightOutcome:
     events = list(events)
     final = _phase(final_phase)
     transitions = [e for e in events if _phase(e.from_phase) != _phase(e.to_phase)]
-    signal_event = next((e for e in transitions if _code(e) == "abort_requested"
+    signal_event = next((e for e in transitions if _code(e) == EventCode.ABORT_REQUESTED
                          and any(e.reason.startswith(name) for name in SIGNAL_NAMES)), None)
     if final == "released":
         last = next((e for e in reversed(transitions) if _phase(e.to_phase) == "released"), None)
@@ -60,13 +62,14 @@ def classify(final_phase, events) -> FlightOutcome:
                              last.reason if last else "stopped commanding", EXIT_RELEASED)
     if signal_event is not None:
         return FlightOutcome("signal", "abort_requested", signal_event.reason, EXIT_SIGNAL)
-    reached = next((e for e in events if _code(e) == "goal_reached"), None)
+    reached = next((e for e in events if _code(e) == EventCode.GOAL_REACHED), None)
     if final == "done" and reached is not None:
         return FlightOutcome("arrived", "goal_reached", reached.reason, EXIT_ARRIVED)
     # The last unplanned transition into a landing or an abort decided it (a brake it recovered from did not);
     # failing that, the last unplanned one of any kind.
-    planned = ("takeoff_done", "goal_reached", "stopped", "hover_done", "landed", "preflight_ok", "armed", "recovered",
-               "loop_recovered", "engaged", "waypoint_reached", "new_goal", "handed_back")
+    planned = (EventCode.TAKEOFF_DONE, EventCode.GOAL_REACHED, EventCode.STOPPED, EventCode.HOVER_DONE,
+               EventCode.LANDED, EventCode.PREFLIGHT_OK, EventCode.ARMED, EventCode.RECOVERED, EventCode.LOOP_RECOVERED,
+               EventCode.ENGAGED, EventCode.WAYPOINT_REACHED, EventCode.NEW_GOAL, EventCode.HANDED_BACK)
     unplanned = [e for e in transitions if _code(e) not in planned]
     cause = next((e for e in reversed(unplanned) if _phase(e.to_phase) in ("land", "aborted")), None)
     if cause is None:

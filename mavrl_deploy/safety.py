@@ -1,7 +1,7 @@
 """The flight supervisor as pure logic: telemetry, depth, network/MPC/loop health and time in; a phase and what to command out.
 
 Phases (nominal): preflight -> arm -> takeoff -> avoid -> goal_reached -> hover -> land -> done.
-`FAILSAFE_TABLE` below is the complete list of reasons the vehicle brakes, holds, lands or is released, one row per
+`FAILSAFE_TABLE` (failsafe_table.py) is the complete list of reasons the vehicle brakes, holds, lands or is released, one row per
 `EventCode`; the airborne failsafes come first, in the order the step checks them (the first that fires wins):
 telemetry, mode, arming, an abort (the operator's, or a loop starved for longer than starve_land_s), battery,
 geofence, an EKF reset, the faults of the MPC, the camera and the network. The avoid phase's per-tick overrides (`telemetry_late`,
@@ -21,20 +21,21 @@ measures (flight/guards.py: depth verdict, MPC failure streak, starvation).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from mavrl_deploy.config import FlightConfig, SafetyConfig
+from mavrl_deploy.failsafe_table import FAILSAFE_TABLE, Failsafe, failsafe_table_markdown  # noqa: F401 - re-exported
 from mavrl_deploy.pilot_goals import PilotGoals
 from mavrl_deploy.preflight import preflight_checks
 from mavrl_deploy.records import EventCode, Phase, SupervisorEvent  # the supervisor's vocabulary, from here too
 from mavrl_deploy.supervisor_io import (
     ALLOWED_TRANSITIONS,
     COMMANDING,
+    FLOOR_MARGIN_M,
+    MPC_FAIL_TICKS,
+    TELEMETRY_LATE_S,
     TERMINAL,
-    TICK_FAIL_BRAKE,
-    TICK_FAIL_LAND_S,
     Action,
     Directive,
     PreflightCheck,
@@ -44,104 +45,6 @@ from mavrl_deploy.supervisor_io import (
     loop_faults,
     name_of,
 )
-
-# Telemetry older than this (several LOCAL_POSITION_NED periods) makes the avoid phase brake on the
-# autopilot's position controller until telemetry_stale_s releases (or the telemetry is fresh again).
-TELEMETRY_LATE_S = 0.15
-# The MPC solver failing this many ticks in a row (its fallback flew them; deadline misses are the loop's load,
-# not the solver, and do not count): `mpc_failing`, braking on position control.
-MPC_FAIL_TICKS = 50
-# Brake and hold altitudes stay this far above the geofence floor (safety.geofence_min_alt_m).
-FLOOR_MARGIN_M = 0.5
-
-
-@dataclass(frozen=True)
-class Failsafe:
-    """One row of the failsafe table: an event code, what raises it, and what the vehicle does."""
-
-    code: EventCode
-    when: str
-    reaction: str
-
-
-FAILSAFE_TABLE: tuple[Failsafe, ...] = (
-    Failsafe(EventCode.TELEMETRY_STALE, "telemetry older than `safety.telemetry_stale_s` (in flight; while arming)",
-             "RELEASED: stop commanding, the autopilot's offboard-loss failsafe takes over (PX4 COM_OF_LOSS_T); "
-             "ABORTED while arming"),
-    Failsafe(EventCode.TELEMETRY_LATE, f"avoid: telemetry older than {TELEMETRY_LATE_S} s, or no state estimate",
-             "this tick brakes on the autopilot's own estimate (zero velocity, no position); the policy keeps its "
-             "schedule; no event (per tick)"),
-    Failsafe(EventCode.MODE_CHANGED, "the mode switched away from OFFBOARD / GUIDED (in LAND: from the land mode)",
-             "RELEASED at once: the pilot or an autopilot failsafe has it"),
-    Failsafe(EventCode.DISARMED, "disarmed while we command (not in LAND)", "RELEASED"),
-    Failsafe(EventCode.LANDED, "disarmed in LAND", "DONE"),
-    Failsafe(EventCode.ABORT_REQUESTED, "SIGTERM / SIGINT / the operator, the mission's time limit, or the loop "
-             "starved for longer than `flight.starve_land_s` (\"loop starved for ...\")",
-             "in flight LAND; on the ground ABORTED"),
-    Failsafe(EventCode.LOW_BATTERY, "battery below `safety.battery_low_v` / `_pct` for `battery_low_hold_s`", "LAND"),
-    Failsafe(EventCode.GEOFENCE, "radius, ceiling, or (avoiding) floor breached", "BRAKE, then LAND once stopped"),
-    Failsafe(EventCode.ESTIMATOR_RESET, "the autopilot's local frame jumped (an EKF reset)",
-             "goal, fence origin and hold points move with it; BRAKE in avoid / take-off, resume after "
-             "`brake_recover_s`; a note in other phases"),
-    Failsafe(EventCode.NONFINITE_MPC, "a non-finite MPC command (avoid, take-off)",
-             "BRAKE on the autopilot's position control; LAND after `brake_timeout_s`"),
-    Failsafe(EventCode.MPC_FAILING, f"the MPC solver failed {MPC_FAIL_TICKS} ticks in a row (its fallback flew them; "
-             "deadline misses do not count)", "latched: BRAKE on position control, LAND after `brake_timeout_s`"),
-    Failsafe(EventCode.DEPTH_INVALID, "avoid: the newest frame is not a uint16 z16 image of its intrinsics' size, is "
-             "empty, has intrinsics that are not finite or not the configured [camera]'s, or has fewer than "
-             "`safety.depth_min_valid_fraction` pixels in range while the view holds ground in range (nose up in "
-             "open space no data is the truth)", "BRAKE; resume after `brake_recover_s` of good frames, LAND after "
-             "`brake_timeout_s`; on the ground the preflight check `depth_valid` fails"),
-    Failsafe(EventCode.NONFINITE_POLICY, "avoid: a non-finite policy output (actor or encoder)",
-             "BRAKE; the policy is stepped on while braking; resume or LAND as above"),
-    Failsafe(EventCode.DEPTH_STALE, "avoid: the newest usable depth (stamps checked where frames enter) older than "
-             "`safety.depth_stale_s`",
-             "BRAKE; resume after `brake_recover_s` of health, LAND after `brake_timeout_s`"),
-    Failsafe(EventCode.PROXIMITY, "avoid: the proximity guard finds depth or missing ground in the braking envelope "
-             "(a note when it caps the speed)", "speed toward it capped; BRAKE if that cannot stop; resume or LAND"),
-    Failsafe(EventCode.TICK_FAILED, f"{TICK_FAIL_BRAKE} failed ticks 0.5 s apart at most", f"BRAKE (failed ticks too, "
-             f"a note); after {TICK_FAIL_LAND_S:g} s LAND (every tick failing: the land mode, a note)"),
-    Failsafe(EventCode.BRAKE_TIMEOUT, "still faulty (or, after a fence breach, still moving) after `brake_timeout_s`",
-             "LAND"),
-    Failsafe(EventCode.RECOVERED, "healthy again for `brake_recover_s` while braking", "back to AVOID or TAKEOFF"),
-    Failsafe(EventCode.STOPPED, "stopped (below `brake_speed_m_s`) at the goal, or after a fence breach",
-             "HOVER; LAND after a fence breach"),
-    Failsafe(EventCode.LOOP_STARVED, "`flight.starve_overruns` deadline misses in `starve_window_s`, or one tick "
-             "`starve_stall_s` late (a note)", "avoid: no policy, no MPC; brake on position control, then hold "
-             "where stopped (above the floor margin)"),
-    Failsafe(EventCode.LOOP_RECOVERED, "fewer than half the misses in every window for `starve_recover_s` (a note)",
-             "the LSTM memory and MPC warm start reset, the policy flies again"),
-    Failsafe(EventCode.LOG_STOPPED, "the flight log stopped (disk full, I/O error) (a note)", "none: the flight goes on"),
-    Failsafe(EventCode.TAKEOFF_TIMEOUT, "mission altitude not reached in `safety.takeoff_timeout_s`", "LAND"),
-    Failsafe(EventCode.MISSION_TIMEOUT, "goal not reached in `flight.mission_timeout_s`", "HOVER, then LAND"),
-    Failsafe(EventCode.SUPERVISOR_ERROR, "the supervisor itself raised", "RELEASED in flight, ABORTED on the ground"),
-    Failsafe(EventCode.PREFLIGHT_FAILED, "a preflight check fails (a note, when the failing set changes)",
-             "stays on the ground"),
-    Failsafe(EventCode.PREFLIGHT_TIMEOUT, "preflight not passed in `safety.preflight_timeout_s`", "ABORTED"),
-    Failsafe(EventCode.PREFLIGHT_OK, "every preflight check passes (and start requested)", "ARM"),
-    Failsafe(EventCode.COMMAND_REJECTED, "the autopilot refused the companion mode or arming (after retries)",
-             "ABORTED on the ground"),
-    Failsafe(EventCode.ARM_TIMEOUT, "not armed in the companion mode in `safety.arm_timeout_s`", "ABORTED"),
-    Failsafe(EventCode.ARMED, "armed in the companion mode", "TAKEOFF"),
-    Failsafe(EventCode.TAKEOFF_DONE, "within `safety.takeoff_tolerance_m` of the mission altitude", "AVOID"),
-    Failsafe(EventCode.GOAL_REACHED, "within `flight.goal_tolerance_m` of the goal", "GOAL_REACHED: brake and hold"),
-    Failsafe(EventCode.HOVER_DONE, "hovered `safety.hover_s`", "LAND; start = \"pilot\": hand back (the autopilot's "
-             "hold mode)"),
-    Failsafe(EventCode.ENGAGED, "the pilot's switch to OFFBOARD / GUIDED in the air", "AVOID; no goal: hand back"),
-    Failsafe(EventCode.WAYPOINT_REACHED, "at a waypoint that is not the last", "AVOID to the next one (a note)"),
-    Failsafe(EventCode.NEW_GOAL, "a DO_REPOSITION to us, a new mission in stand-by", "the goals replaced; AVOID"),
-    Failsafe(EventCode.HANDED_BACK, "the autopilot took its hold mode at our request", "STANDBY"),
-)
-
-
-def failsafe_table_markdown() -> str:
-    """FAILSAFE_TABLE as the markdown table docs/faults.md holds."""
-    rows = ["| code | severity | when | reaction |", "|---|---|---|---|"]
-    rows += [f"| `{f.code}` | {f.code.severity.name.lower()} | {f.when} | {f.reaction} |" for f in FAILSAFE_TABLE]
-    return "\n".join(rows) + "\n"
-
-
-# --- the state machine ------------------------------------------------------------------------------
 
 
 class Supervisor(PilotGoals):

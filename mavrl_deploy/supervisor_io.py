@@ -52,6 +52,15 @@ class Action(str, enum.Enum):
     STANDBY = "standby"    # start = "pilot", not engaged: hold-where-you-are setpoints, when the engage monitor allows
     HAND_BACK = "hand_back"  # hold at target_pos_enu_m and switch the autopilot to its hold mode (the goal is done)
 
+
+# Telemetry older than this (several LOCAL_POSITION_NED periods) makes the avoid phase brake on the
+# autopilot's position controller until telemetry_stale_s releases (or the telemetry is fresh again).
+TELEMETRY_LATE_S = 0.15
+# The MPC solver failing this many ticks in a row (its fallback flew them; deadline misses are the loop's load,
+# not the solver, and do not count): `mpc_failing`, braking on position control.
+MPC_FAIL_TICKS = 50
+# Brake and hold altitudes stay this far above the geofence floor (safety.geofence_min_alt_m).
+FLOOR_MARGIN_M = 0.5
 # The loop's ticks raising this many times in a spell: the supervisor brakes, failed ticks brake themselves
 # (flight/loop.py) ...
 TICK_FAIL_BRAKE = 3
