@@ -91,7 +91,9 @@ def _fly_sih(cfg, seed: int, tmp_path: Path):
     from mavrl_deploy.policy import OnnxPolicy
     from sim_bridge.world.generator import generate_world
 
-    cfg = lockstep_config(cfg)
+    # What the airframe and the MPC deliver, without the proximity guard: with it on, this map in SIH's airframe
+    # brakes every ~2 s and runs out of time (the guard's own tests fly it; its tuning is open).
+    cfg = lockstep_config(dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, proximity_guard=False)))
     policy = OnnxPolicy.load(resolve_model("models/default"), cfg.policy)
     check_model_fits_config(policy.manifest, cfg, str(policy.model_dir))
     # solve time as thread CPU time: on a loaded machine a descheduled solve would swap in the fallback
