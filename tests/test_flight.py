@@ -316,12 +316,16 @@ def test_takeoff_turns_towards_the_goal():
     """Training starts within +-45 deg of the goal's bearing (sim_bridge/env.py), so the take-off yaws to face it."""
     from mavrl_deploy.flight.actuate import Actuator
     from mavrl_deploy.flight.stats import LoopCounters
+    from mavrl_deploy.mavlink.dialects import make_dialect
     from mavrl_deploy.records import Phase
     from mavrl_deploy.supervisor_io import Action, Directive
+
+    cfg = small_config()
 
     class Recorder:
         def __init__(self):
             self.sent = []
+            self.dialect = make_dialect("px4", cfg.mavlink)  # the take-off ramp's position targets (PX4 follows them)
 
         def send_position_target(self, pos_enu_m, vel_enu_m_s, yaw_enu_rad):
             self.sent.append(yaw_enu_rad)
@@ -330,7 +334,6 @@ def test_takeoff_turns_towards_the_goal():
         def log_position_setpoint(self, *a, **k):
             return True
 
-    cfg = small_config()
     link = Recorder()
     actuator = Actuator(cfg, link, Recorder(), pilot=None, counters=LoopCounters())
     tm = type("T", (), {"pos_enu_m": np.array([1.0, 2.0, 0.0])})()
