@@ -33,6 +33,7 @@ machine's wall time approaches.
 
     python bench/dry_run_success.py [--maps 20] [--model models/default] [--out runs/bench-dry-run] [--lockstep]
                                     [--autopilot px4|ardupilot] [--ardupilot-mode GUIDED|GUIDED_NOGPS]
+                                    [--no-proximity-guard]
 """
 
 from __future__ import annotations
@@ -119,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kin-episodes", type=int, default=5, help="kinematic-env episodes per map")
     ap.add_argument("--out", default="runs/bench-dry-run", help="per-map dry-run folders (logs, plots)")
     ap.add_argument("--lockstep", action="store_true", help="fly against the in-process lockstep sim (see above)")
+    ap.add_argument("--no-proximity-guard", action="store_true",
+                    help="fly without [safety] proximity_guard (its own results file): the guard's effect per map")
     ap.add_argument("--setpoint", choices=("attitude", "rates"), default=None,
                     help="mavlink.setpoint (default: the sim config's); a non-default one gets its own results file")
     ap.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4",
@@ -146,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.lockstep:
         cfg = lockstep_config(cfg)
     default_setpoint = cfg.mavlink.setpoint
+    if args.no_proximity_guard:
+        cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, proximity_guard=False))
     if args.setpoint is not None:
         cfg = dataclasses.replace(cfg, mavlink=dataclasses.replace(cfg.mavlink, setpoint=args.setpoint))
     if args.autopilot != "px4":
@@ -206,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     results = RESULTS.with_name("dry_run_success_lockstep.json") if args.lockstep else RESULTS
     if cfg.mavlink.setpoint != default_setpoint:
         results = results.with_name(f"{results.stem}_{cfg.mavlink.setpoint}.json")
+    if args.no_proximity_guard:
+        results = results.with_name(f"{results.stem}_no_guard.json")
     if args.autopilot != "px4":
         mode = "" if cfg.mavlink.ardupilot_mode == "GUIDED" else f"_{cfg.mavlink.ardupilot_mode.lower()}"
         results = results.with_name(f"{results.stem}_{args.autopilot}{mode}.json")
@@ -215,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     results.write_text(json.dumps({"figures": figures, "model": str(model_dir), "maps": n, "radius_m": [lo, hi],
                                    "mode": "lockstep" if args.lockstep else "two processes, real time",
                                    "setpoint": cfg.mavlink.setpoint, "autopilot": args.autopilot,
+                                   "proximity_guard": cfg.safety.proximity_guard,
                                    "ardupilot_mode": cfg.mavlink.ardupilot_mode if args.autopilot == "ardupilot" else None,
                                    "loadavg_1min": os.getloadavg()[0],
                                    "seed_base": args.seed_base, "kin_episodes_per_map": args.kin_episodes,

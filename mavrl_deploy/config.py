@@ -220,6 +220,9 @@ class SafetyConfig:
     proximity_unknown_fraction: float = spec(0.6, 0.05, 1.0, "share of the ground expected in range ahead that "
                                              "is missing from which on the flight direction is unknown, not free")
     proximity_memory_s: float = spec(1.0, 0.0, 10.0, "points seen ahead count this long while it reads no data")
+    proximity_guide_angle_deg: float = spec(30.0, 0.0, 90.0, "when the flight direction is capped, the guard may turn "
+                                            "it up to this far either way toward a freer one (PX4 CP_GUIDE_ANG); 0 = "
+                                            "never")
 
 
 @dataclass(frozen=True)

@@ -19,9 +19,14 @@ exposure), in world ENU:
 - the envelope: at speed v the vehicle stops within v * latency_s + v^2 / (2 decel_m_s2); it may approach a free
   distance f (obstacle distance minus radius and margin) no faster than
   v_max(f) = decel * (-latency + sqrt(latency^2 + 2 f / decel)).
-`ProximityGuard.check` returns the speed cap along the flight direction and, when the cap cannot be met by
-braking along it (already inside the margin, or faster than the cap by more than BRAKE_EXCESS_M_S), a reason to
-brake: the flight loop caps the policy's action with the first and hands the second to the supervisor.
+- guidance (PX4's CP_GUIDE_ANG): when the flight direction is capped, directions up to guide_angle_deg either
+  side are tried; the freest (the highest cap, the nearest to the commanded one among equals), when freer by
+  GUIDE_GAIN_M_S, is where the action is turned. Without it a policy that keeps pushing toward a trunk beside
+  its path and a guard that keeps stopping it would hover there until the mission times out.
+`ProximityGuard.check` returns the speed cap along the flight direction, the guided direction if any, and, when
+neither capping nor turning can be met (already inside the margin, or faster than the cap by more than
+BRAKE_EXCESS_M_S), a reason to brake: the flight loop limits the policy's action with the first two and hands
+the third to the supervisor.
 """
 
 from __future__ import annotations
@@ -51,6 +56,9 @@ MEMORY_BAND_M = 1.5
 UNKNOWN_CONTRADICTION_M = 0.3
 # Remembered unknown regions kept at most (one is added per check that finds one).
 MAX_UNKNOWN_POINTS = 64
+# Guidance: directions tried each side (evenly up to guide_angle_deg), and how much higher a cap must be to turn.
+GUIDE_STEPS = 3
+GUIDE_GAIN_M_S = 0.2
 
 
 @dataclass(frozen=True)
@@ -65,13 +73,14 @@ class GuardParams:
     depth_max_m: float
     unknown_fraction: float     # share of the corridor's expected ground missing that makes it unknown
     memory_s: float             # how long points seen in the flight direction count while it reads no data
+    guide_angle_deg: float = 30.0   # the most a capped flight direction may be turned either way (PX4 CP_GUIDE_ANG)
 
     @staticmethod
     def from_config(cfg) -> GuardParams:
         s = cfg.safety
         return GuardParams(cfg.airframe.radius_m, s.proximity_margin_m, s.proximity_latency_s, s.proximity_decel_m_s2,
                            cfg.camera.depth_min_m, cfg.camera.depth_max_m, s.proximity_unknown_fraction,
-                           s.proximity_memory_s)
+                           s.proximity_memory_s, s.proximity_guide_angle_deg)
 
 
 def stopping_distance_m(speed_m_s: float, latency_s: float, decel_m_s2: float) -> float:
@@ -145,6 +154,9 @@ class ProximityVerdict:
     kind: str
     speed_m_s: float
     brake: str | None = None
+    guide_enu: np.ndarray | None = None     # the freer horizontal unit direction to turn the flight to (guidance)
+    guide_limit_m_s: float = math.inf       # the cap along it
+    guide_angle_deg: float = 0.0            # signed, counter-clockwise from direction_enu
 
     @property
     def capped(self) -> bool:
@@ -156,14 +168,20 @@ FREE = ProximityVerdict(math.inf, None, math.inf, "", 0.0)
 
 def corridor_distance_m(points_enu_m: np.ndarray, pos_enu_m: np.ndarray, dir_xy: np.ndarray, half_width_m: float,
                         half_height_m: float) -> float:
-    """Along-track distance (horizontal) to the nearest point inside the corridor ahead; inf if none."""
+    """Distance ahead (horizontal) of the nearest point inside the corridor, inf if none, measured as the disc of
+    radius half_width_m swept along dir_xy meets it: along - sqrt(half^2 - lateral^2) + half. On the axis that is
+    the along-track distance; a point off to the side is met later (a trunk passed at 0.6 m is no wall at 0.6 m
+    ahead), so the free distance (this minus half_width_m) is the flight left before the envelope touches it."""
     if len(points_enu_m) == 0:
         return math.inf
     rel = points_enu_m - pos_enu_m
     along = rel[:, 0] * dir_xy[0] + rel[:, 1] * dir_xy[1]
     lateral = np.abs(rel[:, 1] * dir_xy[0] - rel[:, 0] * dir_xy[1])
     inside = (along > 0.0) & (lateral <= half_width_m) & (np.abs(rel[:, 2]) <= half_height_m)
-    return float(along[inside].min()) if np.any(inside) else math.inf
+    if not np.any(inside):
+        return math.inf
+    contact = along[inside] - np.sqrt(half_width_m * half_width_m - lateral[inside] ** 2) + half_width_m
+    return float(contact.min())
 
 
 def missing_ground_distance_m(ground_enu_m: np.ndarray, missing: np.ndarray, pos_enu_m: np.ndarray, dir_xy: np.ndarray,
@@ -196,6 +214,13 @@ def window_missing_fraction(fp: FramePoints, dir_xy: np.ndarray) -> float:
     inside = fp.rays_enu[:, 0] * dir_xy[0] + fp.rays_enu[:, 1] * dir_xy[1] >= cos_lim
     n = int(np.count_nonzero(inside))
     return float(np.count_nonzero(fp.ray_missing[inside])) / n if n else 1.0
+
+
+def in_view(fp: FramePoints, dir_xy: np.ndarray) -> bool:
+    """Whether any of the frame's rays lies within WINDOW_HALF_ANGLE_DEG of the horizontal direction: the camera
+    looks that way (what it returns there, data or none, is another matter)."""
+    cos_lim = math.cos(math.radians(WINDOW_HALF_ANGLE_DEG))
+    return bool(np.any(fp.rays_enu[:, 0] * dir_xy[0] + fp.rays_enu[:, 1] * dir_xy[1] >= cos_lim))
 
 
 class ProximityGuard:
@@ -276,6 +301,12 @@ class ProximityGuard:
             return ProximityVerdict(math.inf, u, math.inf, "", speed)
         free = dist - half
         limit = allowed_speed_m_s(free, p.latency_s, p.decel_m_s2)
+        # Only around an obstacle the camera returns (a no-data region's extent is a guess: never steer by it).
+        guide = self._guide(pos, u, half, limit) if speed > limit and kind == "depth" else None
+        if guide is not None:
+            g_dir, g_limit, g_deg = guide
+            if g_limit + BRAKE_EXCESS_M_S >= speed:         # turning is enough: no brake
+                return ProximityVerdict(limit, u, dist, kind, speed, None, g_dir, g_limit, g_deg)
         brake = None
         if free <= 0.0 or speed > limit + BRAKE_EXCESS_M_S:
             what = {"depth": "an obstacle", "unknown": "a no-data region where the ground should show (unknown, "
@@ -285,10 +316,64 @@ class ProximityGuard:
                      f"{max(free, 0.0):.2f} m free (radius {p.radius_m:g} + margin {p.margin_m:g} m)")
         return ProximityVerdict(limit, u, dist, kind, speed, brake)
 
+    def _guide(self, pos: np.ndarray, u: np.ndarray, half: float, limit: float) -> tuple[np.ndarray, float, float] | None:
+        """The freest direction within guide_angle_deg of u: (unit direction, its cap, signed angle deg), or None
+        when none is freer by GUIDE_GAIN_M_S. A candidate counts only where the newest frame looks (in_view), with
+        no remembered unknown region and no missing ground in its corridor; its obstacles are the newest frame's
+        points and the last memory_s's (always, not only where the frame reads no data). Read only."""
+        p, newest = self.p, self._frames[-1]
+        if p.guide_angle_deg <= 0.0:
+            return None
+        best = None
+        step = p.guide_angle_deg / GUIDE_STEPS
+        for k in range(1, GUIDE_STEPS + 1):
+            for sign in (1.0, -1.0):
+                a = math.radians(sign * k * step)
+                c = np.array([u[0] * math.cos(a) - u[1] * math.sin(a), u[0] * math.sin(a) + u[1] * math.cos(a)])
+                if not in_view(newest, c):
+                    continue
+                if any(al > 0.0 and la <= half for al, la in
+                       (tuple(float(x[0]) for x in _along_lateral(pt[None], pos, c)) for _, pt in self._unknown)):
+                    continue
+                if math.isfinite(missing_ground_distance_m(newest.ground_enu_m, newest.ground_missing, pos, c, half,
+                                                           p.unknown_fraction)[0]):
+                    continue                              # missing ground that way: maybe a wall without a return
+                d = min(corridor_distance_m(newest.points_enu_m, pos, c, half, half),
+                        corridor_distance_m(self._memory_points, pos, c, half, half))
+                cap = allowed_speed_m_s(d - half, p.latency_s, p.decel_m_s2)
+                if best is None or cap > best[1] + 1e-9:
+                    best = (c, cap, math.degrees(a))
+        if best is None or best[1] < limit + GUIDE_GAIN_M_S:
+            return None
+        return best
+
 
 def _along_lateral(points_enu_m: np.ndarray, pos_enu_m: np.ndarray, dir_xy: np.ndarray):
     rel = points_enu_m[:, :2] - pos_enu_m[:2]
     return rel[:, 0] * dir_xy[0] + rel[:, 1] * dir_xy[1], np.abs(rel[:, 1] * dir_xy[0] - rel[:, 0] * dir_xy[1])
+
+
+def guided_action(accel_heading_m_s2: np.ndarray, yaw_enu_rad: float, vel_enu_m_s: np.ndarray,
+                  verdict: ProximityVerdict, period_s: float, decel_m_s2: float) -> np.ndarray:
+    """The heading-frame acceleration turned to the verdict's guided direction: the horizontal velocity it commands
+    over one policy period (the estimate's plus the action's) keeps its speed, capped to the guided direction's
+    cap, and points along guide_enu; the acceleration to reach it is no larger than the action's or decel_m_s2
+    (what the guard may command to brake). Vertical unchanged; unchanged without a guided direction."""
+    acc = np.array(accel_heading_m_s2, dtype=float)
+    g = verdict.guide_enu
+    if g is None or not period_s > 0.0:
+        return acc
+    c, s = math.cos(yaw_enu_rad), math.sin(yaw_enu_rad)
+    v = np.asarray(vel_enu_m_s, dtype=float)[:2]
+    a_enu = np.array([c * acc[0] - s * acc[1], s * acc[0] + c * acc[1]])
+    v_cmd = v + a_enu * period_s
+    v_new = np.asarray(g, dtype=float) * min(float(np.linalg.norm(v_cmd)), verdict.guide_limit_m_s)
+    a_new = (v_new - v) / period_s
+    norm, most = float(np.linalg.norm(a_new)), max(float(np.linalg.norm(a_enu)), decel_m_s2)
+    if norm > most:
+        a_new *= most / norm
+    acc[0], acc[1] = c * a_new[0] + s * a_new[1], -s * a_new[0] + c * a_new[1]
+    return acc
 
 
 def proximity_limited_action(accel_heading_m_s2: np.ndarray, yaw_enu_rad: float, vel_enu_m_s: np.ndarray,
@@ -311,6 +396,7 @@ def proximity_limited_action(accel_heading_m_s2: np.ndarray, yaw_enu_rad: float,
 
 
 __all__ = ["FREE", "FramePoints", "GuardParams", "ProximityGuard", "ProximityVerdict", "allowed_speed_m_s",
-           "corridor_distance_m", "frame_points", "missing_ground_distance_m", "proximity_limited_action",
+           "corridor_distance_m", "frame_points", "guided_action", "in_view", "missing_ground_distance_m",
+           "proximity_limited_action",
            "stopping_distance_m",
            "window_missing_fraction"]

@@ -132,3 +132,37 @@ def test_tiny_imitation_run_seeds_encoders_dagger_then_ppo_from_its_actor(tmp_pa
     # The encoders cannot be seeded into an existing run.
     assert main(["train", "all", "--preset", "tiny-imitation", "--run-dir", str(run), "--encoders-from", str(src),
                  "--resume", "--no-eval"]) == 1
+
+
+def test_the_imitation_config_refuses_an_inverted_or_empty_budget():
+    with pytest.raises(ValueError, match="expert speed"):
+        ImitationConfig(expert_v_min_m_s=3.0, expert_v_max_m_s=2.0)
+    with pytest.raises(ValueError, match="expert speed"):
+        ImitationConfig(expert_v_min_m_s=0.0)
+    with pytest.raises(ValueError, match="rounds"):
+        ImitationConfig(rounds=0)
+    assert ImitationConfig(expert_v_min_m_s=2.5, expert_v_max_m_s=2.5).expert_v_max_m_s == 2.5  # fixed speed
+
+
+@pytest.mark.slow
+def test_imitation_rounds_extend_a_finished_stage_and_expert_speed_is_saved(tmp_path):
+    """`mavrl train imitation --resume --imitation-rounds 3` on a finished 2-round stage flies one more round (the
+    saved rounds kept), and `--expert-speed` reaches the run's config (the fixed-speed baseline's recipe)."""
+    from mavrl_deploy.cli import main
+    from mavrl_deploy.learning.checkpoint import make_random_checkpoint
+
+    src = make_random_checkpoint(tmp_path / "src", seed=5)
+    run = tmp_path / "run"
+    assert main(["train", "imitation", "--preset", "tiny-imitation", "--run-dir", str(run), "--encoders-from", str(src),
+                 "--expert-speed", "2.0", "2.0"]) == 0
+    stage = run / "stage5a_imitation"
+    assert (stage / "DONE").is_file()
+    first = (stage / "samples_01.npz").read_bytes()
+    cfg = json.loads((run / "train_config.json").read_text())["imitation"]
+    assert cfg["expert_v_min_m_s"] == cfg["expert_v_max_m_s"] == 2.0
+    assert main(["train", "imitation", "--run-dir", str(run), "--resume", "--imitation-rounds", "3"]) == 0
+    rows = (stage / "progress.csv").read_text().splitlines()
+    assert len(rows) == 1 + 3 and rows[-1].startswith("2,")
+    assert (stage / "samples_01.npz").read_bytes() == first and (stage / "DONE").is_file()
+    assert json.loads((stage / "state.json").read_text())["rounds_done"] == 3
+    assert main(["train", "imitation", "--run-dir", str(run), "--resume", "--expert-speed", "3.0", "2.0"]) == 1

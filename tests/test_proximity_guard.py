@@ -4,6 +4,7 @@ a textureless wall (its pixels no data) and open ground."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -18,6 +19,7 @@ from mavrl_deploy.proximity_guard import (
     allowed_speed_m_s,
     corridor_distance_m,
     frame_points,
+    guided_action,
     proximity_limited_action,
     stopping_distance_m,
 )
@@ -63,7 +65,11 @@ def test_envelope_inverts_the_stopping_distance():
 
 def test_corridor_takes_the_nearest_point_ahead_within_its_width_and_height():
     pts = np.array([[3.0, 0.5, 2.5], [2.0, 0.8, 2.5], [1.0, 0.0, 4.0], [-1.0, 0.0, 2.5], [4.0, -0.1, 2.0]])
-    assert corridor_distance_m(pts, POS, np.array([1.0, 0.0]), 0.7, 0.7) == pytest.approx(3.0)
+    # The nearest is the point 3 m ahead, 0.5 m to the side: the 0.7 m disc swept along x meets it 0.49 m early.
+    assert corridor_distance_m(pts, POS, np.array([1.0, 0.0]), 0.7, 0.7) == pytest.approx(3.0 - math.sqrt(0.24) + 0.7)
+    on_axis, beside = np.array([[2.0, 0.0, 2.5]]), np.array([[2.0, 0.65, 2.5]])
+    assert corridor_distance_m(on_axis, POS, np.array([1.0, 0.0]), 0.7, 0.7) == pytest.approx(2.0)
+    assert corridor_distance_m(beside, POS, np.array([1.0, 0.0]), 0.7, 0.7) > 2.4   # passed, not met head-on
     assert corridor_distance_m(pts, POS, np.array([0.0, 1.0]), 0.7, 0.7) == math.inf
     assert corridor_distance_m(pts[:0], POS, np.array([1.0, 0.0]), 0.7, 0.7) == math.inf
 
@@ -76,8 +82,14 @@ def test_a_thin_pole_ahead_caps_the_speed_and_brakes_when_too_fast():
     assert slow.kind == "depth" and slow.distance_m == pytest.approx(3.97, abs=0.05)
     assert slow.limit_m_s == pytest.approx(allowed_speed_m_s(slow.distance_m - 0.7, 0.2, 3.0))
     assert not slow.capped and slow.brake is None
-    fast = g.check(POS, [5.0, 0.0, 0.0])
-    assert fast.capped and fast.brake is not None and "an obstacle 3.9" in fast.brake
+    # Without guidance 5 m/s cannot stop before it: brake. With it (the default), a direction 10 deg off is free.
+    rigid = ProximityGuard(dataclasses.replace(P, guide_angle_deg=0.0))
+    rigid.on_frame(d, K, cam, q, 0.0)
+    fast = rigid.check(POS, [5.0, 0.0, 0.0])
+    assert fast.capped and fast.brake is not None and "an obstacle 3.9" in fast.brake and fast.guide_enu is None
+    turned = g.check(POS, [5.0, 0.0, 0.0])
+    assert turned.capped and turned.brake is None and abs(turned.guide_angle_deg) == pytest.approx(10.0)
+    assert turned.guide_limit_m_s == math.inf
     assert g.check(POS, [0.0, 2.0, 0.0]).distance_m == math.inf          # not in that direction
     assert g.check(POS, [0.1, 0.0, 0.0]) is FREE                          # no flight direction
 
@@ -159,3 +171,30 @@ def test_flying_where_the_camera_does_not_look_keeps_the_points_seen_a_moment_ag
     g.on_frame(*render(world())[0:1], K, cam, q, 0.1)                 # the next frame: the poles out of view
     north = g.check(np.array([1.5, 0.0, 2.5]), [0.0, 2.0, 0.0])
     assert north.kind == "memory" and north.distance_m == pytest.approx(0.8, abs=0.1) and north.brake is not None
+
+
+def test_guidance_turns_the_commanded_velocity_and_never_steers_by_a_no_data_region():
+    """A 1 m wide pillar 3 m ahead: 4 m/s toward it cannot stop, 30 deg to one side is free: the guard turns the
+    action there (speed kept, acceleration no larger than the action's or the brake's). The same pillar without a
+    return (textureless) is braked for, not steered around: where a no-data region ends is not known."""
+    pillar = world(boxes=[(3.5, 0.0, 2.5, 0.5, 0.5, 3.0, 0.0)])       # face at x = 3, y from -0.5 to 0.5
+    g = ProximityGuard(P)
+    d, cam, q = render(pillar)
+    g.on_frame(d, K, cam, q, 0.0)
+    v = g.check(POS, [4.0, 0.0, 0.0])
+    assert v.kind == "depth" and v.capped and v.brake is None and v.guide_enu is not None
+    assert abs(v.guide_angle_deg) == pytest.approx(30.0) and v.guide_limit_m_s > 4.0
+    narrow = ProximityGuard(dataclasses.replace(P, guide_angle_deg=20.0))   # 20 deg is not enough: brake
+    narrow.on_frame(d, K, cam, q, 0.0)
+    assert narrow.check(POS, [4.0, 0.0, 0.0]).brake is not None
+    acc = guided_action(np.array([0.0, 0.0, 0.2]), 0.0, np.array([4.0, 0.0, 0.0]), v, 0.1, 3.0)
+    v_new = np.array([4.0, 0.0]) + acc[:2] * 0.1
+    assert acc[2] == 0.2 and np.linalg.norm(acc[:2]) <= 3.0 + 1e-9
+    turned = math.degrees(math.atan2(v_new[1], v_new[0]))
+    assert 0.0 < abs(turned) <= 30.0 and np.sign(turned) == np.sign(v.guide_angle_deg)
+    np.testing.assert_allclose(guided_action(np.ones(3), 0.0, np.zeros(3), FREE, 0.1, 3.0), np.ones(3))
+    blind = ProximityGuard(P)
+    d, cam, q = textureless(pillar, world())
+    blind.on_frame(d, K, cam, q, 0.0)
+    w = blind.check(POS, [5.0, 0.0, 0.0])
+    assert w.kind == "unknown" and w.capped and w.guide_enu is None

@@ -75,6 +75,10 @@ def _common(c: argparse.ArgumentParser) -> None:
     c.add_argument("--free-steps", type=int, help="stage-1 total env steps (overrides the preset / saved config)")
     c.add_argument("--ppo-steps", type=int, help="stage-5 total env steps (e.g. 8000000 to extend a run)")
     c.add_argument("--warmup-iters", type=int, help="stage-5 iterations at the warm-up radius before the dense curriculum")
+    c.add_argument("--imitation-rounds", type=int, help="stage-5a DAgger rounds (e.g. 20 to extend a run)")
+    c.add_argument("--expert-speed", nargs=2, type=float, metavar=("MIN", "MAX"),
+                   help="stage-5a expert speed in clutter and in the open, m/s; MIN = MAX trains the fixed-speed "
+                        "baseline (paper §V-B)")
     c.add_argument("--collect-files", type=int, help="stage-2 number of files")
     c.add_argument("--collect-envs", type=int, help="stage-2 drones per file")
     c.add_argument("--vae-minutes", type=float, help="stage-3 wall-clock budget")
@@ -84,13 +88,17 @@ def _common(c: argparse.ArgumentParser) -> None:
 
 
 def _overrides(args: argparse.Namespace) -> tuple[dict, dict]:
-    ov: dict[str, dict] = {"ppo_free": {}, "ppo": {}, "collect": {}, "vae": {}, "memory": {}}
+    ov: dict[str, dict] = {"ppo_free": {}, "ppo": {}, "collect": {}, "vae": {}, "memory": {}, "imitation": {}}
     if args.free_steps is not None:
         ov["ppo_free"]["total_steps"] = args.free_steps
     if args.ppo_steps is not None:
         ov["ppo"]["total_steps"] = args.ppo_steps
     if args.warmup_iters is not None:
         ov["ppo"]["warmup_iters"] = args.warmup_iters
+    if args.imitation_rounds is not None:
+        ov["imitation"]["rounds"] = args.imitation_rounds
+    if args.expert_speed is not None:
+        ov["imitation"]["expert_v_min_m_s"], ov["imitation"]["expert_v_max_m_s"] = args.expert_speed
     if args.collect_files is not None:
         ov["collect"]["n_files"] = args.collect_files
     if args.collect_envs is not None:

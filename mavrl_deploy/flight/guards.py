@@ -10,6 +10,7 @@ value per tick. `speed_limited_action` is the hard speed limit applied to the po
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 
@@ -118,12 +119,16 @@ class ProximityWatch:
 
     def limited(self, action: PolicyAction, est: StateEstimate) -> PolicyAction:
         """The action with the guard's cap toward the obstacle (unchanged when nothing is capped)."""
-        from mavrl_deploy.proximity_guard import proximity_limited_action
+        from mavrl_deploy.proximity_guard import guided_action, proximity_limited_action
 
-        if self.verdict is None or not self.verdict.capped:
+        v = self.verdict
+        if v is None or not v.capped:
             return action
-        acc = proximity_limited_action(action.accel_heading_m_s2, est.yaw_enu_rad, est.vel_enu_m_s, self.verdict,
-                                       self.params.decel_m_s2)
+        acc, decel = action.accel_heading_m_s2, self.params.decel_m_s2
+        if v.guide_enu is not None:     # turned toward the freer direction, then capped along that one
+            acc = guided_action(acc, est.yaw_enu_rad, est.vel_enu_m_s, v, self.period_s, decel)
+            v = dataclasses.replace(v, limit_m_s=v.guide_limit_m_s, direction_enu=v.guide_enu)
+        acc = proximity_limited_action(acc, est.yaw_enu_rad, est.vel_enu_m_s, v, decel)
         return PolicyAction(acc, action.yaw_rate_rad_s)
 
 

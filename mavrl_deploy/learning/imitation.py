@@ -141,8 +141,10 @@ def run_imitation(run_dir: Path, cfg: TrainConfig, resume: bool = True) -> dict[
     if done_rounds:
         actor.load_state_dict(torch.load(stage_dir / "actor.pt", map_location="cpu", weights_only=True))
         LOG.info("imitation: resumed after round %d", done_rounds)
+    if done_rounds < ic.rounds and (stage_dir / "DONE").exists():
+        (stage_dir / "DONE").unlink()  # extended (--imitation-rounds): unfinished again until its last round
     env_cfg = EnvConfig()
-    expert = Expert(ExpertConfig(v_max_m_s=ic.expert_v_max_m_s))
+    expert = Expert(ExpertConfig(v_min_m_s=ic.expert_v_min_m_s, v_max_m_s=ic.expert_v_max_m_s))
     base = IMITATION_SEED_BASE + 50_000 * cfg.seed
     steps_per_round = ic.steps_per_round // ic.n_envs
     maps_per_round = math.ceil(steps_per_round / ic.steps_per_map)

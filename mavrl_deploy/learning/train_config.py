@@ -82,18 +82,27 @@ class MemoryConfig:
 class ImitationConfig:
     """Stage 5a (our recipe, learning.imitation): DAgger from the privileged expert before PPO."""
 
-    rounds: int = 10
+    def __post_init__(self) -> None:
+        if not (0.0 < self.expert_v_min_m_s <= self.expert_v_max_m_s <= 10.0):
+            raise ValueError(f"imitation: expert speed {self.expert_v_min_m_s}-{self.expert_v_max_m_s} m/s; expected "
+                             "0 < min <= max <= 10")
+        if self.rounds < 1 or self.steps_per_round < self.n_envs or self.max_samples < 1:
+            raise ValueError(f"imitation: rounds {self.rounds} >= 1, steps_per_round {self.steps_per_round} >= n_envs "
+                             f"{self.n_envs} and max_samples {self.max_samples} >= 1 expected")
+
+    rounds: int = 20
     steps_per_round: int = 40_000  # env steps collected per round (all envs together)
     n_envs: int = 40
     steps_per_map: int = 100  # per env: a new map every 4,000 steps, as PPO's iterations
     beta_decay_rounds: int = 5  # the expert's share of episodes falls from 1 (round 0) to 0 at this round
     radius_m: tuple[float, float] = (2.0, 6.0)  # Poisson radius U(lo, hi): down to the benchmark's densest 2.1 m
     free_map_share: float = 0.05  # maps without obstacles
-    expert_v_max_m_s: float = 5.0
+    expert_v_min_m_s: float = 1.5  # the expert's speed in the tightest clutter ...
+    expert_v_max_m_s: float = 5.0  # ... and in the open; equal values make the fixed-speed baseline (paper §V-B)
     epochs: int = 4
     batch_size: int = 1024
     learning_rate: float = 1e-3
-    max_samples: int = 600_000
+    max_samples: int = 1_000_000
     action_weights: tuple[float, float, float, float] = (1.0, 1.0, 0.5, 1.0)
 
 
