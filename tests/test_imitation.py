@@ -11,7 +11,7 @@ import torch
 
 from mavrl_deploy.learning.actor_critic import DeterministicActor
 from mavrl_deploy.learning.expert import Expert, ExpertConfig, carrot, cell_costs, clearance_grid, expert_action, goal_field
-from mavrl_deploy.learning.imitation import beta_for_round, fit_actor
+from mavrl_deploy.learning.imitation import beta_for_round, fit_actor, round_radius_m
 from mavrl_deploy.learning.train_config import ImitationConfig, from_dict, imitation_config, to_dict
 from sim_bridge.env import ARRIVED, RUNNING, EnvConfig, KinematicBatch, make_map_info
 from sim_bridge.world.generator import generate_world
@@ -142,6 +142,14 @@ def test_the_imitation_config_refuses_an_inverted_or_empty_budget():
     with pytest.raises(ValueError, match="rounds"):
         ImitationConfig(rounds=0)
     assert ImitationConfig(expert_v_min_m_s=2.5, expert_v_max_m_s=2.5).expert_v_max_m_s == 2.5  # fixed speed
+    with pytest.raises(ValueError, match="dense_rounds"):
+        ImitationConfig(rounds=5, dense_rounds=6)
+
+
+def test_the_density_curriculum_takes_the_last_rounds_maps_from_the_dense_range():
+    ic = ImitationConfig(rounds=30, dense_rounds=10, radius_m=(2.0, 6.0), dense_radius_m=(2.0, 4.0))
+    assert [round_radius_m(r, ic) for r in (0, 19, 20, 29)] == [(2.0, 6.0), (2.0, 6.0), (2.0, 4.0), (2.0, 4.0)]
+    assert {round_radius_m(r, ImitationConfig(rounds=3)) for r in range(3)} == {(2.0, 6.0)}
 
 
 @pytest.mark.slow
@@ -160,7 +168,9 @@ def test_imitation_rounds_extend_a_finished_stage_and_expert_speed_is_saved(tmp_
     first = (stage / "samples_01.npz").read_bytes()
     cfg = json.loads((run / "train_config.json").read_text())["imitation"]
     assert cfg["expert_v_min_m_s"] == cfg["expert_v_max_m_s"] == 2.0
-    assert main(["train", "imitation", "--run-dir", str(run), "--resume", "--imitation-rounds", "3"]) == 0
+    assert main(["train", "imitation", "--run-dir", str(run), "--resume", "--imitation-rounds", "3",
+                 "--dense-rounds", "1"]) == 0
+    assert json.loads((run / "train_config.json").read_text())["imitation"]["dense_rounds"] == 1
     rows = (stage / "progress.csv").read_text().splitlines()
     assert len(rows) == 1 + 3 and rows[-1].startswith("2,")
     assert (stage / "samples_01.npz").read_bytes() == first and (stage / "DONE").is_file()

@@ -76,6 +76,7 @@ def _common(c: argparse.ArgumentParser) -> None:
     c.add_argument("--ppo-steps", type=int, help="stage-5 total env steps (e.g. 8000000 to extend a run)")
     c.add_argument("--warmup-iters", type=int, help="stage-5 iterations at the warm-up radius before the dense curriculum")
     c.add_argument("--imitation-rounds", type=int, help="stage-5a DAgger rounds (e.g. 20 to extend a run)")
+    c.add_argument("--dense-rounds", type=int, help="stage-5a: the last N rounds on the dense maps (dense_radius_m)")
     c.add_argument("--expert-speed", nargs=2, type=float, metavar=("MIN", "MAX"),
                    help="stage-5a expert speed in clutter and in the open, m/s; MIN = MAX trains the fixed-speed "
                         "baseline (paper §V-B)")
@@ -97,6 +98,8 @@ def _overrides(args: argparse.Namespace) -> tuple[dict, dict]:
         ov["ppo"]["warmup_iters"] = args.warmup_iters
     if args.imitation_rounds is not None:
         ov["imitation"]["rounds"] = args.imitation_rounds
+    if args.dense_rounds is not None:
+        ov["imitation"]["dense_rounds"] = args.dense_rounds
     if args.expert_speed is not None:
         ov["imitation"]["expert_v_min_m_s"], ov["imitation"]["expert_v_max_m_s"] = args.expert_speed
     if args.collect_files is not None:

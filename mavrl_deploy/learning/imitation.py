@@ -8,7 +8,8 @@ action (learning.expert) by regression, the way Agile Autonomy trained its stude
   student otherwise, and every visited state is labelled by the expert (DAgger): the student learns to
   recover from the states its own mistakes lead to;
 - after each round the student is trained on all labelled states so far (the newest `max_samples`).
-Maps: a new seeded map every `steps_per_map` env steps, Poisson radius U(radius_m), from their own seed range.
+Maps: a new seeded map every `steps_per_map` env steps, Poisson radius U(radius_m), from their own seed range; the
+last `dense_rounds` rounds draw from U(dense_radius_m) instead (where the student still collides most).
 
 Resumable: every round writes actor.pt, the round's samples (samples_RR.npz, observations as float16),
 state.json, a progress.csv row, and ckpt/ (a full checkpoint that `mavrl train evaluate` flies). Stage 5 then
@@ -44,6 +45,11 @@ def beta_for_round(round_index: int, ic: ImitationConfig) -> float:
     if round_index == 0:
         return 1.0
     return float(max(0.0, 1.0 - round_index / max(ic.beta_decay_rounds, 1)))
+
+
+def round_radius_m(round_index: int, ic: ImitationConfig) -> tuple[float, float]:
+    """The Poisson radius range a round draws its maps from: the last dense_rounds rounds the dense one."""
+    return tuple(ic.dense_radius_m) if round_index >= ic.rounds - ic.dense_rounds else tuple(ic.radius_m)
 
 
 def action_loss(pred_unit: torch.Tensor, label_unit: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -153,7 +159,7 @@ def run_imitation(run_dir: Path, cfg: TrainConfig, resume: bool = True) -> dict[
         def get(k: int):  # noqa: ANN202 - MapInfo
             idx = round_index * maps_per_round + k
             u = np.random.default_rng([cfg.seed, idx, 7]).uniform()
-            lo, hi = ic.radius_m
+            lo, hi = round_radius_m(round_index, ic)
             radius = None if u < ic.free_map_share else lo + (hi - lo) * (u - ic.free_map_share) / (1 - ic.free_map_share)
             return maps.make_map(base + idx, radius, env_cfg, map_id=base + idx)
         return get

@@ -86,6 +86,9 @@ class ImitationConfig:
         if not (0.0 < self.expert_v_min_m_s <= self.expert_v_max_m_s <= 10.0):
             raise ValueError(f"imitation: expert speed {self.expert_v_min_m_s}-{self.expert_v_max_m_s} m/s; expected "
                              "0 < min <= max <= 10")
+        if not (0 <= self.dense_rounds <= self.rounds) or not (0.5 <= self.dense_radius_m[0] <= self.dense_radius_m[1]):
+            raise ValueError(f"imitation: dense_rounds {self.dense_rounds} within 0..rounds {self.rounds} and "
+                             f"0.5 <= dense_radius_m {self.dense_radius_m} ascending expected")
         if self.rounds < 1 or self.steps_per_round < self.n_envs or self.max_samples < 1:
             raise ValueError(f"imitation: rounds {self.rounds} >= 1, steps_per_round {self.steps_per_round} >= n_envs "
                              f"{self.n_envs} and max_samples {self.max_samples} >= 1 expected")
@@ -96,6 +99,8 @@ class ImitationConfig:
     steps_per_map: int = 100  # per env: a new map every 4,000 steps, as PPO's iterations
     beta_decay_rounds: int = 5  # the expert's share of episodes falls from 1 (round 0) to 0 at this round
     radius_m: tuple[float, float] = (2.0, 6.0)  # Poisson radius U(lo, hi): down to the benchmark's densest 2.1 m
+    dense_rounds: int = 0  # the last this many rounds draw their maps from dense_radius_m (a density curriculum)
+    dense_radius_m: tuple[float, float] = (2.0, 4.0)
     free_map_share: float = 0.05  # maps without obstacles
     expert_v_min_m_s: float = 1.5  # the expert's speed in the tightest clutter ...
     expert_v_max_m_s: float = 5.0  # ... and in the open; equal values make the fixed-speed baseline (paper §V-B)
