@@ -96,6 +96,10 @@ def test_the_recipe_round_trips_through_the_run_config():
     assert back.recipe == "imitation" and back.ppo.warm_start == "imitation"
     with pytest.raises(ValueError, match="recipe"):
         from_dict({**to_dict(cfg), "recipe": "magic"})
+    from mavrl_deploy.learning.train_config import PRESETS
+
+    # `mavrl train all` trains the shipped model's recipe; the paper's stays one flag away.
+    assert PRESETS["default"]() == cfg and PRESETS["paper"]().recipe == "paper"
 
 
 @pytest.mark.slow

@@ -66,8 +66,9 @@ def _guarded(handler):  # noqa: ANN001, ANN202 - wraps a subcommand handler
 def _common(c: argparse.ArgumentParser) -> None:
     c.add_argument("--run-dir", type=Path, default=Path("runs/default"), help="run directory (default runs/default)")
     c.add_argument("--preset", default="default", choices=("default", "paper", "imitation", "tiny", "tiny-imitation"),
-                   help="recipe and budget for a new run: default = paper (the published stages 1-5); imitation = "
-                        "our recipe (DAgger warm start, denser maps, room for speed); tiny* = CI-sized")
+                   help="recipe and budget for a new run: default = imitation, our recipe (DAgger warm start, "
+                        "denser maps, room for speed: what the shipped model was trained with); paper = the "
+                        "published stages 1-5 exactly; tiny* = CI-sized")
     c.add_argument("--encoders-from", type=Path, metavar="CHECKPOINT",
                    help="a new run only: take the VAE and LSTM from this checkpoint (e.g. models/default/torch) and "
                         "mark stages 1-4 done, so the run trains only the policy")

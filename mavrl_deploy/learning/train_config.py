@@ -183,7 +183,8 @@ def tiny_imitation_config(seed: int = 0) -> TrainConfig:
         ppo=dataclasses.replace(base.ppo, warm_start="imitation", critic_warmup_iters=1, log_std_init=-1.2))
 
 
-PRESETS = {"default": TrainConfig, "paper": TrainConfig, "imitation": imitation_config, "tiny": tiny_config,
+# `default` is the recipe the shipped model was trained with (ours); `paper` stays the published one.
+PRESETS = {"default": imitation_config, "paper": TrainConfig, "imitation": imitation_config, "tiny": tiny_config,
            "tiny-imitation": tiny_imitation_config}
 
 
