@@ -332,9 +332,10 @@ class ProximityGuard:
                 c = np.array([u[0] * math.cos(a) - u[1] * math.sin(a), u[0] * math.sin(a) + u[1] * math.cos(a)])
                 if not in_view(newest, c):
                     continue
-                if any(al > 0.0 and la <= half for al, la in
-                       (tuple(float(x[0]) for x in _along_lateral(pt[None], pos, c)) for _, pt in self._unknown)):
-                    continue
+                if self._unknown:
+                    along, lateral = _along_lateral(np.array([pt for _, pt in self._unknown]), pos, c)
+                    if np.any((along > 0.0) & (lateral <= half)):
+                        continue                          # a remembered no-data region that way
                 if math.isfinite(missing_ground_distance_m(newest.ground_enu_m, newest.ground_missing, pos, c, half,
                                                            p.unknown_fraction)[0]):
                     continue                              # missing ground that way: maybe a wall without a return
