@@ -201,7 +201,7 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
                  log_kind: str = "lockstep", clock_factory: Callable[[object], LockstepClock] | None = None,
                  pilot_start: bool = False, gcs_send_to: tuple[str, int] | None = None,
                  before_flight: Callable[[object], None] | None = None,
-                 log_sinks: tuple = ()) -> LockstepFlight:
+                 log_sinks: tuple = (), sim=None) -> LockstepFlight:
     """Fly one mission in lockstep over real UDP; `hooks(loop, sim, t_s)` run after every sim step.
 
     After the loop ends, the sim keeps running `settle_s` more (nobody commanding), so the caller sees
@@ -212,6 +212,9 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
     gcs_send_to: the sim's ground-station link sends there; before_flight(sim): run once before the loop starts
     (e.g. a mission upload while a thread paces the sim).
     log_sinks: get every logged message as written (FlightLogWriter.add_sink: the live view).
+    sim: fly against this LockstepSim as it is (the vehicle where it is, in the air or not: a daemon restarted
+    mid-flight) on the port it sends to; the caller keeps it and closes it (world and the gcs arguments only
+    describe it then).
     """
     from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
@@ -220,10 +223,14 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
     from mavrl_deploy.viz.channels import attach_foxglove_channels
     from sim_bridge.lockstep import LockstepSim
 
-    port = free_udp_port()
-    sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=("127.0.0.1", port), start_yaw_enu_rad=start_yaw_enu_rad,
-                      autopilot=sim_kind_for(cfg.mavlink.autopilot),
-                      gcs_listen=("127.0.0.1", 0) if gcs_send_to is not None else None, gcs_send_to=gcs_send_to)
+    owned = sim is None
+    if owned:
+        port = free_udp_port()
+        sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=("127.0.0.1", port),
+                          start_yaw_enu_rad=start_yaw_enu_rad, autopilot=sim_kind_for(cfg.mavlink.autopilot),
+                          gcs_listen=("127.0.0.1", 0) if gcs_send_to is not None else None, gcs_send_to=gcs_send_to)
+    else:
+        port = sim.autopilot.send_to[1]
     try:
         if before_flight is not None:
             before_flight(sim)
@@ -248,7 +255,8 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
             sim.step(settle_s)
         return LockstepFlight(result, sim, loop, Path(log_path))
     finally:
-        sim.close()
+        if owned:
+            sim.close()
 
 
 # --- two processes ----------------------------------------------------------------------------------

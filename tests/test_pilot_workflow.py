@@ -87,6 +87,7 @@ class ScriptedPilot:
         self.acks: list[tuple[int, int, int]] = []
         self.seen: list[tuple[float, str, Phase]] = []   # (sim t, the mode the daemon's link shows, the daemon's phase)
         self.marks: dict[str, float] = {}
+        self.goals: tuple = ()                            # the daemon's goals when the pilot engaged it
 
     def _go(self, stage: str, t: float) -> None:
         self.stage, self.t_stage = stage, t
@@ -96,8 +97,8 @@ class ScriptedPilot:
         p = list(p) + [0.0] * (7 - len(p))
         self.conn.mav.command_long_send(1, component, command, 0, *p)
 
-    def __call__(self, loop, sim, t: float) -> None:
-        ap = sim.autopilot
+    def keep_up(self, loop, t: float) -> None:
+        """The ground station's heartbeat, what the companion told it, and what the daemon (when one runs) sees."""
         if t >= self.next_hb:
             self.conn.mav.heartbeat_send(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, 0)
             self.next_hb = t + 1.0
@@ -106,9 +107,13 @@ class ScriptedPilot:
                 self.texts.append(m.text.rstrip("\x00"))
             elif m.get_type() == "COMMAND_ACK" and m.get_srcComponent() == 191:
                 self.acks.append((m.command, m.result, m.target_system))
-        tm = loop.link.telemetry
+        tm = None if loop is None else loop.link.telemetry
         if tm is not None:
             self.seen.append((t, tm.mode.name, loop.phase))
+
+    def __call__(self, loop, sim, t: float) -> None:
+        ap = sim.autopilot
+        self.keep_up(loop, t)
         st = ap.state
         if self.stage == "wait" and t > 6.0:                       # the daemon idles in stand-by meanwhile
             assert loop.phase == Phase.STANDBY, loop.phase
@@ -123,6 +128,7 @@ class ScriptedPilot:
             self.conn.mav.manual_control_send(1, 0, 0, 500, 0, 0)
             if t - self.t_stage > 1.5:
                 self.command(SET_MODE, 1, *MODE_OFFBOARD)            # the pilot's switch: engage
+                self.goals = loop.supervisor.goals                    # what the daemon read from the autopilot
                 self._go("mission", t)
         elif self.stage == "mission":
             if loop.phase == Phase.STANDBY and ap.mode == MODE_LOITER:   # flown, held, handed back
@@ -188,6 +194,16 @@ def test_pilot_workflow_mavsdk_mission_engage_hand_back_reposition_and_release(p
     reached = [e for e in r.events if e.code == "goal_reached"]
     assert len(reached) == 2 and reached[-1].t_s > new_goals[-1].t_s
     np.testing.assert_allclose(f.loop.supervisor.goal_enu_m[:2], repo[:2], atol=0.05)
+    # MAVSDK's three waypoints, as the daemon read them (each at its altitude above home), flown in order.
+    home_up_m = ap.home_enu_m[2]
+    np.testing.assert_allclose(np.array(p.goals), np.array(wps) + [0.0, 0.0, home_up_m], atol=0.05)
+    t_wp, pos = r.trajectory_t_s, r.trajectory_pos_enu_m
+    t_back = next(e.t_s for e in r.events if e.code == "handed_back")
+    arrived = [float(t_wp[np.argmax(np.linalg.norm(pos[:, :2] - wp[:2], axis=1) < cfg.flight.goal_tolerance_m)])
+               for wp in wps]
+    assert p.marks["mission"] < arrived[0] < arrived[1] < arrived[2] < t_back, (arrived, t_back)
+    up_m = [float(pos[np.searchsorted(t_wp, a), 2]) for a in arrived]
+    np.testing.assert_allclose(up_m, [wp[2] + home_up_m for wp in wps], atol=0.25)     # 2.5 m, 3.0 m, 2.5 m
     assert (mav.MAV_CMD_DO_REPOSITION, mav.MAV_RESULT_ACCEPTED, 255) in p.acks
     # The operator was told, by STATUSTEXT through the autopilot's forwarding.
     for word in ("preflight_ok", "engaged", "waypoint_reached", "handed_back", "new_goal", "mode_changed"):
@@ -195,3 +211,117 @@ def test_pilot_workflow_mavsdk_mission_engage_hand_back_reposition_and_release(p
     # A pilot's switch releases on the tick that first sees it (within one setpoint period).
     after = [(t, mode, phase) for t, mode, phase in p.seen if t > p.marks["switch"] and mode == "POSCTL"]
     assert after and after[0][2] == Phase.STANDBY, after[:3]
+
+
+class DaemonKilled(BaseException):
+    """The daemon's process killed between two ticks (SIGKILL, the watchdog): from here on it sends nothing."""
+
+
+class RestartPilot(ScriptedPilot):
+    """The pilot of the restart test. With the first daemon: take off in Position, engage, and 2 s into the avoidance
+    the daemon dies. With the second, started while the vehicle hovers in Position (the offboard-loss failsafe's
+    mode): a switch to OFFBOARD in the air, then land, take off again, engage, and take it back mid-avoidance."""
+
+    def __call__(self, loop, sim, t: float) -> None:
+        ap = sim.autopilot
+        self.keep_up(loop, t)
+        stage, dt = self.stage, t - self.t_stage
+        throttle = {"climb1": 800, "climb2": 800, "descend": 250}.get(stage, 500)
+        self.conn.mav.manual_control_send(1, 0, 0, throttle, 0, 0)
+        if stage in ("wait", "landed") and loop.phase == Phase.STANDBY and dt > 1.0:
+            self.command(SET_MODE, 1, *MODE_POSCTL)
+            self.command(ARM, 1)
+            self._go("climb1" if stage == "wait" else "climb2", t)
+        elif stage.startswith("climb") and ap.state.pos_enu_m[2] > 2.3:
+            self._go("settle" + stage[-1], t)
+        elif stage.startswith("settle") and dt > 1.5:
+            self.command(SET_MODE, 1, *MODE_OFFBOARD)                 # the pilot's switch: engage
+            self._go("engage" + stage[-1], t)
+        elif stage == "engage1" and loop.phase == Phase.AVOID and dt > 2.0:
+            self._go("killed", t)
+            raise DaemonKilled
+        elif stage == "restarted" and dt > 2.0:
+            self.command(SET_MODE, 1, *MODE_OFFBOARD)                 # the pilot tries to hand it over in the air
+            self._go("offboard_in_air", t)
+        elif stage == "offboard_in_air" and dt > 1.0:
+            self.marks["mode_before_landing"] = ap.mode
+            self._go("descend", t)
+        elif stage == "descend" and not ap.armed:                     # landed, disarmed by the autopilot
+            self._go("landed", t)
+        elif stage == "engage2" and loop.phase == Phase.AVOID and dt > 2.0:
+            self.command(SET_MODE, 1, *MODE_POSCTL)                   # the pilot takes it back mid-avoidance
+            self._go("switch", t)
+        elif stage == "switch" and loop.phase == Phase.STANDBY and dt > 1.0:
+            self._go("done", t)
+            loop.request_abort("the test is over")
+        if stage != "done" and t > 150.0:
+            loop.request_abort(f"stuck in the pilot's stage {stage}")
+
+
+def test_a_daemon_restarted_mid_air_sends_nothing_until_the_pilot_lands_and_engages_again(pilot_models, empty_world,
+                                                                                           tmp_path):
+    from test_fly_no_pilot import FORBIDDEN
+
+    from mavrl_deploy.dryrun import fly_lockstep
+    from sim_bridge.lockstep import LockstepSim
+
+    cfg = small_config()
+    policy, mpc = load_parts(cfg, pilot_models["goal"])
+    s = empty_world.start_enu_m
+    goal = (s[0] + 12.0, s[1], 2.5)
+    sim = LockstepSim(cfg, empty_world, send_to=("127.0.0.1", free_udp_port()), gcs_listen=("127.0.0.1", 0),
+                      gcs_send_to=("127.0.0.1", free_udp_port()))
+    wire: list[tuple[float, str, int | None]] = []      # what reached the autopilot on the companion's link
+    sim.autopilot.on_message = lambda t, link, m: wire.append((t, m.get_type(), getattr(m, "command", None))) \
+        if link == "onboard" else None
+    p = RestartPilot(sim.autopilot.gcs_listen_addr, [], None)
+    hooks = (lambda lp, sm, t: p(lp, sm, t),)
+    try:
+        with pytest.raises(DaemonKilled):
+            fly_lockstep(cfg, empty_world, goal, policy, mpc, tmp_path / "first.mcap", hooks=hooks, max_sim_s=60.0,
+                         pilot_start=True, sim=sim)
+        for _ in range(150):                                   # 3 s until the new daemon runs: nobody commands
+            sim.step(0.02)
+            p.keep_up(None, sim.time_s)
+            p.conn.mav.manual_control_send(1, 0, 0, 500, 0, 0)
+        ap = sim.autopilot
+        assert ap.armed and ap.mode == MODE_POSCTL and ap.state.pos_enu_m[2] > 2.0    # the failsafe's Position, aloft
+        p._go("restarted", sim.time_s)
+        f = fly_lockstep(cfg, empty_world, goal, policy, mpc, tmp_path / "second.mcap", hooks=hooks, max_sim_s=150.0,
+                         settle_s=0.0, pilot_start=True, sim=sim)
+    finally:
+        p.conn.close()
+        sim.close()
+    m, r = p.marks, f.result
+    assert p.stage == "done", (p.stage, m, [str(e) for e in r.events])
+    assert sim.crash is None
+    second = [(t, kind, cmd) for t, kind, cmd in wire if t > m["restarted"]]
+    flying = ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET")
+    # In the air the new daemon sent no setpoint at all (so PX4 refused the pilot's OFFBOARD), nor any command.
+    aloft = [w for w in second if w[0] < m["landed"]]
+    assert aloft and not [w for w in aloft if w[1] in flying], sorted({w[1] for w in aloft})
+    refused = [res for t, link, _, _, cmd, res in ap.command_log if link == "gcs" and cmd == SET_MODE
+               and m["offboard_in_air"] - 0.1 < t < m["descend"]]
+    assert refused and mav.MAV_RESULT_ACCEPTED not in refused and m["mode_before_landing"] == MODE_POSCTL
+    # Landed and disarmed, its preflight passed: stand-by setpoints only (what PX4 needs to accept OFFBOARD), until
+    # the pilot's engage after a new take-off.
+    assert not [w for w in second if w[1] == "SET_ATTITUDE_TARGET" and w[0] < m["engage2"]]
+    assert [w for w in second if w[1] == "SET_POSITION_TARGET_LOCAL_NED" and m["landed"] < w[0] < m["engage2"]]
+    # Neither daemon ever armed, switched modes, took off or landed: asserted where the commands arrive.
+    assert not [w for w in wire if w[1] == "SET_MODE" or w[2] in FORBIDDEN]
+    assert not [e for e in ap.command_log if e[1] == "onboard"]
+    codes = r.event_codes()
+    assert codes.count("engaged") == 1 and codes.index("preflight_failed") < codes.index("engaged")
+    # ... and told the pilot why it stays out of this flight (STATUSTEXT, forwarded to the ground station).
+    assert any("on_ground: landed_state IN_AIR" in e.reason and "already armed" in e.reason for e in r.events)
+    assert "on_ground: landed_state IN_AIR" in "".join(p.texts), p.texts      # 50-character chunks, in order
+    assert [e for e in r.events if e.code == "engaged"][0].t_s > m["engage2"]
+    # Engaged, it flies: its attitude targets reach the autopilot and the vehicle closes on the goal.
+    assert len([w for w in second if w[1] == "SET_ATTITUDE_TARGET" and m["engage2"] < w[0] < m["switch"]]) > 50
+    t, pos = r.trajectory_t_s, r.trajectory_pos_enu_m
+    gap = [float(np.linalg.norm(pos[np.searchsorted(t, m[k]), :2] - np.array(goal[:2]))) for k in ("engage2", "switch")]
+    assert gap[1] < gap[0] - 1.0, gap
+    # The pilot's switch released it on the tick that saw it: no attitude target reaches the autopilot after that.
+    sight = next((t, phase) for t, mode, phase in p.seen if t > m["switch"] and mode == "POSCTL")
+    assert sight[1] == Phase.STANDBY
+    assert max(t for t, kind, _ in second if kind == "SET_ATTITUDE_TARGET") <= sight[0]

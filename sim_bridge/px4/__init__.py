@@ -91,5 +91,6 @@ quadrotor and sends the telemetry that is due; messages due on one tick share on
 Files: `ids`, `modes`, `params`, `setpoints`, `controllers`, `land_detector`, `commander`, `messages`,
 `streams`, `transport`, `fastframes`, `mission`, `manual`; the pure, socket-free ones can be used and tested alone.
 In-process (no MAVLink) callers can use `arm()`, `disarm()`, `set_mode((main, sub))` (the same checks as
-the commands) and read `state`, `mode`, `armed`, `crash`, `statustexts`.
+the commands) and read `state`, `mode`, `armed`, `crash`, `statustexts`; `on_message(t_s, link, msg)`, when
+set, sees every message that arrived, as it arrived, before it is handled (a test's record of the wire).
 """

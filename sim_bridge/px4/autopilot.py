@@ -66,6 +66,9 @@ class SimAutopilot(Px4Commander, Px4ModeControl, Px4Telemetry):
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.on_crash = on_crash
         self.on_statustext = on_statustext
+        # on_message(t_s, link, msg): every message that arrived (parsed, signature passed), before it is handled:
+        # what a peer sent, as it reached the autopilot (tests assert on the wire with it).
+        self.on_message: Callable[[float, str, object], None] | None = None
         sim = config.sim
         self.quad = Quadrotor(config.airframe, world, seed=sim.seed if seed is None else seed,
                               physics_rate_hz=sim.physics_rate_hz, gust_std_m_s2=sim.gust_std_m_s2)
@@ -277,6 +280,8 @@ class SimAutopilot(Px4Commander, Px4ModeControl, Px4Telemetry):
         for transport in self._transports():
             for msg, peer in transport.receive(self.time_s):
                 try:
+                    if self.on_message is not None:
+                        self.on_message(self.time_s, peer.link, msg)
                     self._forward(msg, peer)
                     self._handle(msg, peer)
                 except Exception as exc:  # noqa: BLE001 - one message must not take the autopilot down
