@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "mavrl_deploy.commands.export_cmd",
     "mavrl_deploy.commands.finetune_cmd",
     "mavrl_deploy.commands.sim_cmd",
+    "mavrl_deploy.commands.camera_bridge_cmd",
     "mavrl_deploy.commands.log_cmd",
     "mavrl_deploy.commands.fly_cmd",
     "mavrl_deploy.commands.dryrun_cmd",

@@ -201,7 +201,7 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
                  log_kind: str = "lockstep", clock_factory: Callable[[object], LockstepClock] | None = None,
                  pilot_start: bool = False, gcs_send_to: tuple[str, int] | None = None,
                  before_flight: Callable[[object], None] | None = None,
-                 log_sinks: tuple = (), sim=None) -> LockstepFlight:
+                 log_sinks: tuple = (), sim=None, sim_camera: bool = True) -> LockstepFlight:
     """Fly one mission in lockstep over real UDP; `hooks(loop, sim, t_s)` run after every sim step.
 
     After the loop ends, the sim keeps running `settle_s` more (nobody commanding), so the caller sees
@@ -215,6 +215,7 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
     sim: fly against this LockstepSim as it is (the vehicle where it is, in the air or not: a daemon restarted
     mid-flight) on the port it sends to; the caller keeps it and closes it (world and the gcs arguments only
     describe it then).
+    sim_camera=False: the sim renders nothing (an external autopilot's stand-in; depth_source_factory gives the camera).
     """
     from mavrl_deploy.flightlog.writer import FlightLogWriter
     from mavrl_deploy.mavlink.link import MavlinkLink
@@ -227,7 +228,7 @@ def fly_lockstep(cfg: DroneConfig, world, goal_enu_m, policy, mpc, log_path: str
     if owned:
         port = free_udp_port()
         sim = LockstepSim(cfg, world, listen=("127.0.0.1", 0), send_to=("127.0.0.1", port),
-                          start_yaw_enu_rad=start_yaw_enu_rad, autopilot=sim_kind_for(cfg.mavlink.autopilot),
+                          start_yaw_enu_rad=start_yaw_enu_rad, autopilot=sim_kind_for(cfg.mavlink.autopilot), camera=sim_camera,
                           gcs_listen=("127.0.0.1", 0) if gcs_send_to is not None else None, gcs_send_to=gcs_send_to)
     else:
         port = sim.autopilot.send_to[1]
@@ -270,13 +271,22 @@ class DryRunOutput:
     plot_path: Path
     summary_path: Path
     sim_log_path: Path | None        # None in lockstep (the sim runs in this process)
+    bridge_log_path: Path | None = None   # the camera bridge's output (camera_bridge=True)
 
 
-def _sim_command(config_path: Path, world_path: Path, listen_port: int, send_port: int, camera: str,
-                 autopilot: str = "px4") -> list[str]:
+def _sim_command(config_path: Path, world_path: Path, listen_port: int, send_port: int, camera: str | None,
+                 autopilot: str = "px4", gcs_port: int | None = None) -> list[str]:
+    """camera None: `--no-camera`; gcs_port: the ground-station link sends there (else to the default 14550)."""
     return [sys.executable, "-m", "mavrl_deploy.cli", "sim", "--world", str(world_path), "--config", str(config_path),
-            "--listen", f"127.0.0.1:{listen_port}", "--send-to", f"127.0.0.1:{send_port}", "--camera", camera,
-            "--autopilot", autopilot]
+            "--listen", f"127.0.0.1:{listen_port}", "--send-to", f"127.0.0.1:{send_port}",
+            *(["--no-camera"] if camera is None else ["--camera", camera]), "--autopilot", autopilot,
+            *(["--gcs-send-to", f"127.0.0.1:{gcs_port}"] if gcs_port is not None else [])]
+
+
+def _bridge_command(config_path: Path, world_path: Path, gcs_port: int, camera: str, pose_log: Path) -> list[str]:
+    """`mavrl camera-bridge` following the sim's ground-station link and serving the camera socket."""
+    return [sys.executable, "-m", "mavrl_deploy.cli", "camera-bridge", "--world", str(world_path), "--config",
+            str(config_path), "--mavlink", f"udpin:127.0.0.1:{gcs_port}", "--camera", camera, "--pose-log", str(pose_log)]
 
 
 def auto_start_config(cfg: DroneConfig) -> DroneConfig:
@@ -287,8 +297,12 @@ def auto_start_config(cfg: DroneConfig) -> DroneConfig:
 
 def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, model_dir: str | Path | None = None,
             max_flight_s: float | None = None, print_fn=print, policy=None, mpc=None,
-            notifier=None, report: bool = True, log_sinks: tuple = ()) -> DryRunOutput:
+            notifier=None, report: bool = True, log_sinks: tuple = (), camera_bridge: bool = False) -> DryRunOutput:
     """Start `mavrl sim` as its own process, fly the flight loop against it over UDP, summarise and plot.
+
+    camera_bridge=True: the sim runs without its camera (`--no-camera`, as an external autopilot's SITL would) and
+    `mavrl camera-bridge`, a third process, renders the depth at the pose the sim reports on its ground-station link
+    (bridge.log, bridge.pid and bridge_poses.jsonl: each frame's pose and obstacle clearance).
 
     goal_enu_m defaults to the world's goal; model_dir to cfg.policy.model_dir. `policy`/`mpc` may be passed
     in already loaded (benchmarks fly many maps with one). Writes flight.mcap, summary.json, trajectory.png,
@@ -311,21 +325,32 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
     sock_dir = Path(tempfile.mkdtemp(prefix="mavrl-dry-"))   # short path: AF_UNIX addresses are <= 107 bytes
     camera = f"unix:{sock_dir / 'camera.sock'}"
     sim_port, daemon_port = free_udp_port(), free_udp_port()
-    sim_log = out / "sim.log"
+    gcs_port = free_udp_port() if camera_bridge else None
+    sim_log, bridge_log, pose_log = out / "sim.log", out / "bridge.log", out / "bridge_poses.jsonl"
+    if camera_bridge and pose_log.exists():
+        raise DryRunError(f"{pose_log} exists (a camera bridge's pose log): choose another output folder")
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(PACKAGE_ROOT), env.get("PYTHONPATH")]))
     clock = MonotonicClock()
     log_path = out / "flight.mcap"
     with open(sim_log, "wb") as sim_out:
-        proc = subprocess.Popen(_sim_command(config_path, world_path, sim_port, daemon_port, camera,
-                                             sim_kind_for(cfg.mavlink.autopilot)), stdout=sim_out,
+        proc = subprocess.Popen(_sim_command(config_path, world_path, sim_port, daemon_port,
+                                             None if camera_bridge else camera, sim_kind_for(cfg.mavlink.autopilot),
+                                             gcs_port), stdout=sim_out,
                                 stderr=subprocess.STDOUT, env=env, start_new_session=True, preexec_fn=_lower_priority)
     (out / "sim.pid").write_text(f"{proc.pid}\n")     # so whoever kills this process can stop the sim too
+    bridge = None
+    if camera_bridge:
+        with open(bridge_log, "wb") as bridge_out:
+            bridge = subprocess.Popen(_bridge_command(config_path, world_path, gcs_port, camera, pose_log),
+                                      stdout=bridge_out, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                      preexec_fn=_lower_priority)
+        (out / "bridge.pid").write_text(f"{bridge.pid}\n")
     try:
         link = MavlinkLink(dataclasses.replace(cfg.mavlink, url=f"udpin:127.0.0.1:{daemon_port}"), clock)
         depth = SimCameraSource(camera, lambda: telemetry_boot_offset(link), clock)
         try:
-            _wait_for_sim(proc, link, depth, sim_log)
+            _wait_for_sim(proc, link, depth, sim_log, *((bridge, bridge_log) if bridge is not None else ()))
         except BaseException:
             depth.close()
             link.close()
@@ -349,6 +374,8 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
             if previous is not None:
                 signal.signal(signal.SIGTERM, previous)
     finally:
+        if bridge is not None:
+            _stop(bridge)
         _stop(proc)
         shutil.rmtree(sock_dir, ignore_errors=True)
     sim_text = sim_log.read_text(errors="replace")
@@ -367,7 +394,10 @@ def dry_run(cfg: DroneConfig, world, out_dir: str | Path, *, goal_enu_m=None, mo
     if EventCode.LOOP_STARVED in result.event_codes():
         print_fn("this machine could not run the loop in real time beside the sim (loop_starved above): "
                  "`mavrl dry-run --lockstep` flies the same loop with the sim stepping while the loop waits")
-    return DryRunOutput(summary, result, log_path, plot_path, summary_path, sim_log)
+    if bridge is not None:
+        said = bridge_log.read_text(errors="replace").strip().splitlines()
+        print_fn(said[-1] if said else "camera bridge: no output")
+    return DryRunOutput(summary, result, log_path, plot_path, summary_path, sim_log, bridge_log if bridge else None)
 
 
 def lockstep_config(cfg: DroneConfig) -> DroneConfig:
@@ -420,13 +450,15 @@ def _main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
 
 
-def _wait_for_sim(proc: subprocess.Popen, link, depth, sim_log: Path) -> None:
-    """Until the sim's heartbeat and first camera frame arrive (or it dies / times out)."""
+def _wait_for_sim(proc: subprocess.Popen, link, depth, sim_log: Path, bridge: subprocess.Popen | None = None,
+                  bridge_log: Path | None = None) -> None:
+    """Until the sim's heartbeat and first camera frame arrive (or it, or the camera bridge, dies / times out)."""
     deadline = time.monotonic() + SIM_START_TIMEOUT_S
     while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise DryRunError(f"the sim process exited with status {proc.returncode}; its output:\n"
-                              + sim_log.read_text(errors="replace")[-2000:])
+        for name, p, log in (("sim", proc, sim_log), ("camera bridge", bridge, bridge_log)):
+            if p is not None and p.poll() is not None:
+                raise DryRunError(f"the {name} process exited with status {p.returncode}; its output:\n"
+                                  + log.read_text(errors="replace")[-2000:])
         link.poll()
         if link.telemetry is not None and depth.latest() is not None:
             return

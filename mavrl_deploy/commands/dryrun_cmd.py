@@ -38,6 +38,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", action="store_true",
                    help="fly against the sim in this process, stepped while the loop waits (same loop, MAVLink over "
                         "UDP, camera, MPC): deterministic, and it flies on a machine too busy for real time")
+    p.add_argument("--camera-bridge", action="store_true",
+                   help="run the sim without its camera (`mavrl sim --no-camera`, standing in for PX4 or ArduPilot "
+                        "SITL) and `mavrl camera-bridge` rendering the depth at the pose the sim reports on its "
+                        "ground-station link (two-process runs only)")
     p.add_argument("--autopilot", choices=("px4", "ardupilot"), default=None,
                    help="fly against the simulated PX4 (default) or ArduCopter; sets [mavlink] autopilot")
     p.add_argument("--ardupilot-mode", choices=("GUIDED", "GUIDED_NOGPS"), default=None,
@@ -67,6 +71,9 @@ def _run(args: argparse.Namespace) -> int:
     from sim_bridge.server import load_world_arg
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.camera_bridge and args.lockstep:
+        print("mavrl dry-run: --camera-bridge runs the bridge as its own process: not with --lockstep", file=sys.stderr)
+        return 2
     cfg = load_drone_config(args.config) if args.config else load_sim_config()
     cfg = with_autopilot(cfg, args.autopilot, args.ardupilot_mode)
     try:
@@ -85,8 +92,9 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     try:
         fly = dry_run_lockstep if args.lockstep else dry_run
+        extra = {"camera_bridge": True} if args.camera_bridge else {}
         res = fly(cfg, world, out, goal_enu_m=args.goal, model_dir=model, max_flight_s=args.max_flight_s,
-                  print_fn=lambda line: print(line, flush=True), log_sinks=(live,) if live else ())
+                  print_fn=lambda line: print(line, flush=True), log_sinks=(live,) if live else (), **extra)
     except (DryRunError, ManifestError) as exc:
         print(f"mavrl dry-run: {exc}", file=sys.stderr)
         return 1
