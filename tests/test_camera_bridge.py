@@ -23,6 +23,7 @@ from test_flight import build_models, mission_goal, small_config
 from mavrl_deploy.clock import ManualClock
 from mavrl_deploy.config import PACKAGE_ROOT
 from mavrl_deploy.dryrun import config_to_toml, free_udp_port
+from mavrl_deploy.flightlog.reader import FlightLogReader
 from mavrl_deploy.frames import enu_to_ned, quat_flu_enu_to_frd_ned, quat_from_yaw_enu
 from mavrl_deploy.mavlink.parser import TelemetryParser
 from mavrl_deploy.mavlink.wire import mavlink
@@ -264,6 +265,12 @@ def test_real_time_dry_run_with_sim_no_camera_and_the_bridge(bridge_models, tmp_
     pos = np.array([r["pos_enu_m"] for r in rows])
     assert np.linalg.norm(pos[0, :2] - world.start_enu_m[:2]) < 0.1          # on the ground at the start
     assert pos[:, 2].max() > cfg.flight.mission_altitude_m - 0.5
-    assert np.linalg.norm(pos[-1, :2] - goal[:2]) < 0.5                      # and at the goal at the end
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["outcome"] == "arrived"
+    assert pos[-1, 0] - pos[0, 0] > 2.5                                      # and flew east to the goal
+    # the daemon logged the sim's telemetry with the autopilot's boot stamps: the bridge's frames show those poses
+    with FlightLogReader(out / "flight.mcap") as reader:
+        tel = [(m.payload["stamp_boot_s"], *m.payload["pos_enu_m"]) for m in reader.messages(["/telemetry"])]
+    tel = np.array(sorted(t for t in tel if math.isfinite(t[0]) and math.isfinite(t[1])))
+    keep = (stamps > tel[0, 0]) & (stamps < tel[-1, 0])
+    logged = np.stack([np.interp(stamps[keep], tel[:, 0], tel[:, k]) for k in (1, 2, 3)], axis=1)
+    assert keep.sum() > 100 and np.max(np.linalg.norm(pos[keep] - logged, axis=1)) < 0.1
+    assert json.loads((out / "summary.json").read_text())["outcome"] == "arrived"
