@@ -222,7 +222,8 @@ class CameraBridge:
 
     def summary(self) -> str:
         st = self.stats
-        clear = f"{st.min_clearance_m:.2f} m" if math.isfinite(st.min_clearance_m) else "no obstacle in the world"
+        clear = (f"{st.min_clearance_m:.2f} m" if math.isfinite(st.min_clearance_m)
+                 else "none in the world" if st.frames else "none (no frame)")
         return (f"camera bridge: frames {st.frames}, poses refused {st.refused}"
                 + (f" (last: {st.last_refusal})" if st.last_refusal else "")
                 + f", autopilot reboots {st.reboots}; closest obstacle {clear}, frames in contact {st.contacts}")

@@ -61,7 +61,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     cam = p.add_mutually_exclusive_group()
     cam.add_argument("--camera", default="unix:/tmp/mavrl-sim-camera.sock", metavar="ADDRESS",
                      help="camera stream address: unix:PATH or tcp:HOST:PORT (default unix:/tmp/mavrl-sim-camera.sock)")
-    cam.add_argument("--no-camera", action="store_true", help="run the autopilot only")
+    cam.add_argument("--no-camera", action="store_true",
+                     help="run the autopilot only (as an external autopilot's SITL: `mavrl camera-bridge` can follow "
+                          "its ground-station link and serve the depth)")
     p.add_argument("--signing-key", default=None, metavar="FILE",
                    help="MAVLink 2 signing secret (32 bytes or 64 hex digits, mode 0600); default: no signing")
     p.add_argument("--duration", type=positive_float, default=None, metavar="S",
