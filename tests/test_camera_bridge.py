@@ -175,7 +175,8 @@ def test_camera_bridge_cli_refuses_bad_values(tmp_path, capsys):
     for argv, says in ((["--origin", "1,2"], "--origin"), (["--origin", "nan,0,0"], "--origin"),
                        (["--max-pose-age-ms", "0"], "--max-pose-age-ms"), (["--telemetry-hz", "-1"], "--telemetry-hz"),
                        (["--telemetry-hz", "1e9"], "--telemetry-hz"), (["--world", "-3"], "seed must be >= 0"),
-                       (["--camera", "bogus"], "--camera"), (["--pose-log", str(existing)], "exists")):
+                       (["--camera", "bogus"], "--camera"), (["--mavlink", "udpin:127.0.0.1:99999"], "--mavlink"),
+                       (["--pose-log", str(existing)], "exists")):
         args = ["camera-bridge", "--world", "1", "--mavlink", "udpin:127.0.0.1:0", *argv]
         try:
             rc = main(args)
@@ -194,23 +195,22 @@ def bridge_models(tmp_path_factory):
     return build_models(tmp_path_factory.getbasetemp() / "flight-models")
 
 
-@pytest.mark.integration
-def test_lockstep_flight_with_the_bridge_following_the_sims_gcs_link(bridge_models, tmp_path):
-    """The sim without a camera; the bridge, in the loop's thread on the sim's clock, follows the sim's ground-station
-    link over UDP and is the daemon's only depth source: the flight arrives, and every frame shows the true pose of
-    its stamp."""
+def fly_lockstep_with_bridge(model_dir, out):
+    """(LockstepFlight, pose-log rows, true (t, x, y, z) after every step): the sim without a camera, the bridge in
+    the loop's thread on the sim's clock following the sim's ground-station link over UDP, the daemon's only depth."""
     from mavrl_deploy.dryrun import fly_lockstep, load_policy_and_mpc, lockstep_config
     from mavrl_deploy.sensors.sim import LockstepDepthSource
     from sim_bridge.camera_bridge import CameraBridge, open_bridge_link
 
     cfg = lockstep_config(small_config())
     world = generate_world(1, obstacle_free=True)
-    policy, mpc = load_policy_and_mpc(cfg, bridge_models["goal"])
+    policy, mpc = load_policy_and_mpc(cfg, model_dir)
     gcs_port, parts, truth = free_udp_port(), {}, []
+    out.mkdir(parents=True, exist_ok=True)
 
     def depth_source(sim):
         parts["bridge"] = CameraBridge(cfg, world, open_bridge_link(cfg, f"udpin:127.0.0.1:{gcs_port}", sim.clock),
-                                       sim.clock, pose_log=tmp_path / "poses.jsonl")
+                                       sim.clock, pose_log=out / "poses.jsonl")
         return LockstepDepthSource(parts["bridge"])     # the bridge's newest frame, as the sim's would be
 
     def hook(loop, sim, t):
@@ -218,24 +218,38 @@ def test_lockstep_flight_with_the_bridge_following_the_sims_gcs_link(bridge_mode
         parts["bridge"].tick()
 
     try:
-        f = fly_lockstep(cfg, world, mission_goal(world, cfg, 3.0), policy, mpc, tmp_path / "flight.mcap",
+        f = fly_lockstep(cfg, world, mission_goal(world, cfg, 3.0), policy, mpc, out / "flight.mcap",
                          hooks=(hook,), sim_camera=False, gcs_send_to=("127.0.0.1", gcs_port),
                          depth_source_factory=depth_source, max_sim_s=60.0)
     finally:
         if "bridge" in parts:
             parts["bridge"].close()
+    return f, [json.loads(s) for s in (out / "poses.jsonl").read_text().splitlines()], np.array(truth)
+
+
+@pytest.mark.integration
+def test_lockstep_flight_with_the_bridge_following_the_sims_gcs_link(bridge_models, tmp_path):
+    """The flight arrives on the bridge's frames alone, and every frame shows the true pose of its stamp."""
+    f, rows, t = fly_lockstep_with_bridge(bridge_models["goal"], tmp_path)
     assert f.result.phase.value == "done" and "goal_reached" in [e.code.value for e in f.result.events]
     assert f.sim.camera is None and f.sim.frames_rendered == 0 and f.sim.crash is None
-    rows = [json.loads(s) for s in (tmp_path / "poses.jsonl").read_text().splitlines()]
     stamps = np.array([r["stamp_boot_s"] for r in rows])
     assert len(rows) > 200 and np.all(np.diff(stamps) > 0) and np.all(np.diff([r["seq"] for r in rows]) > 0)
-    assert np.median(np.diff(stamps)) == pytest.approx(1 / cfg.camera.fps_hz, abs=0.01)   # about one frame a period
-    t = np.array(truth)
+    assert np.median(np.diff(stamps)) == pytest.approx(1 / 30.0, abs=0.01)   # about one frame a 30 Hz period
     keep = (stamps > t[0, 0]) & (stamps < t[-1, 0])
     pos = np.array([r["pos_enu_m"] for r in rows])[keep]
     true_pos = np.stack([np.interp(stamps[keep], t[:, 0], t[:, k]) for k in (1, 2, 3)], axis=1)
     assert np.max(np.linalg.norm(pos - true_pos, axis=1)) < 0.05
     assert np.ptp(pos[:, 0]) > 2.5 and np.ptp(pos[:, 2]) > 1.0    # it followed the take-off and the flight east
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+def test_lockstep_flight_with_the_bridge_is_deterministic(bridge_models, tmp_path):
+    """Two lockstep flights with the bridge render the same frames at the same poses (the pose logs are equal)."""
+    _, first, _ = fly_lockstep_with_bridge(bridge_models["goal"], tmp_path / "a")
+    _, second, _ = fly_lockstep_with_bridge(bridge_models["goal"], tmp_path / "b")
+    assert len(first) > 200 and first == second
 
 
 @pytest.mark.slow
