@@ -2,7 +2,9 @@
 autopilot, a three-waypoint mission uploaded by MAVSDK's mission plugin on the ground-station link, and a scripted
 pilot on that link (pymavlink: Position mode, arm, throttle up on MANUAL_CONTROL, the switch to OFFBOARD, a "go to"
 addressed to the companion, the switch back). What the daemon sends is asserted where it arrives: the sim's
-command_log of every mode, arm, take-off and land request with the link it came on."""
+command_log of every mode, arm, take-off and land request with the link it came on. The restart test kills the
+engaged daemon (or sends it SIGTERM) and starts another while the vehicle is in the air: what the new one sends is
+recorded as it reaches the autopilot (SimAutopilot.on_message)."""
 
 import dataclasses
 import math
@@ -17,7 +19,7 @@ from test_flight import build_models, load_parts, small_config
 
 from mavrl_deploy.safety import Phase
 from sim_bridge.px4.messages import lat_lon
-from sim_bridge.px4.modes import MODE_LOITER, MODE_OFFBOARD, MODE_POSCTL
+from sim_bridge.px4.modes import MODE_LAND, MODE_LOITER, MODE_OFFBOARD, MODE_POSCTL
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 SET_MODE, ARM = mav.MAV_CMD_DO_SET_MODE, mav.MAV_CMD_COMPONENT_ARM_DISARM
@@ -219,8 +221,14 @@ class DaemonKilled(BaseException):
 
 class RestartPilot(ScriptedPilot):
     """The pilot of the restart test. With the first daemon: take off in Position, engage, and 2 s into the avoidance
-    the daemon dies. With the second, started while the vehicle hovers in Position (the offboard-loss failsafe's
-    mode): a switch to OFFBOARD in the air, then land, take off again, engage, and take it back mid-avoidance."""
+    the daemon is killed (`stop` "kill") or gets SIGTERM ("sigterm": it lands, and the pilot's switch to Position
+    takes the vehicle back). With the second, started while the vehicle hovers in Position (the offboard-loss
+    failsafe's, or the pilot's): a switch to OFFBOARD in the air, then land, take off again, engage, and take it
+    back mid-avoidance."""
+
+    def __init__(self, gcs_addr, stop: str) -> None:
+        super().__init__(gcs_addr, [], None)
+        self.stop = stop
 
     def __call__(self, loop, sim, t: float) -> None:
         ap = sim.autopilot
@@ -238,8 +246,13 @@ class RestartPilot(ScriptedPilot):
             self.command(SET_MODE, 1, *MODE_OFFBOARD)                 # the pilot's switch: engage
             self._go("engage" + stage[-1], t)
         elif stage == "engage1" and loop.phase == Phase.AVOID and dt > 2.0:
-            self._go("killed", t)
-            raise DaemonKilled
+            self._go("stopped", t)
+            if self.stop == "kill":
+                raise DaemonKilled
+            loop.request_abort("SIGTERM")                             # what `systemctl restart` sends
+        elif stage == "stopped" and ap.mode == MODE_LAND:
+            self.command(SET_MODE, 1, *MODE_POSCTL)                   # the pilot takes it back from the landing
+            self._go("taken_back", t)
         elif stage == "restarted" and dt > 2.0:
             self.command(SET_MODE, 1, *MODE_OFFBOARD)                 # the pilot tries to hand it over in the air
             self._go("offboard_in_air", t)
@@ -258,8 +271,9 @@ class RestartPilot(ScriptedPilot):
             loop.request_abort(f"stuck in the pilot's stage {stage}")
 
 
-def test_a_daemon_restarted_mid_air_sends_nothing_until_the_pilot_lands_and_engages_again(pilot_models, empty_world,
-                                                                                           tmp_path):
+@pytest.mark.parametrize("stop", ["kill", "sigterm"])
+def test_a_daemon_restarted_mid_air_sends_nothing_until_the_pilot_lands_and_engages_again(stop, pilot_models,
+                                                                                           empty_world, tmp_path):
     from test_fly_no_pilot import FORBIDDEN
 
     from mavrl_deploy.dryrun import fly_lockstep
@@ -274,18 +288,22 @@ def test_a_daemon_restarted_mid_air_sends_nothing_until_the_pilot_lands_and_enga
     wire: list[tuple[float, str, int | None]] = []      # what reached the autopilot on the companion's link
     sim.autopilot.on_message = lambda t, link, m: wire.append((t, m.get_type(), getattr(m, "command", None))) \
         if link == "onboard" else None
-    p = RestartPilot(sim.autopilot.gcs_listen_addr, [], None)
+    p = RestartPilot(sim.autopilot.gcs_listen_addr, stop)
     hooks = (lambda lp, sm, t: p(lp, sm, t),)
+    first = dict(hooks=hooks, max_sim_s=60.0, settle_s=0.0, pilot_start=True, sim=sim)
     try:
-        with pytest.raises(DaemonKilled):
-            fly_lockstep(cfg, empty_world, goal, policy, mpc, tmp_path / "first.mcap", hooks=hooks, max_sim_s=60.0,
-                         pilot_start=True, sim=sim)
+        if stop == "kill":
+            with pytest.raises(DaemonKilled):
+                fly_lockstep(cfg, empty_world, goal, policy, mpc, tmp_path / "first.mcap", **first)
+        else:                   # it lands on SIGTERM; released by the pilot's switch, it ends
+            f1 = fly_lockstep(cfg, empty_world, goal, policy, mpc, tmp_path / "first.mcap", **first)
+            assert p.stage == "taken_back" and f1.result.phase == Phase.ABORTED, [str(e) for e in f1.result.events]
         for _ in range(150):                                   # 3 s until the new daemon runs: nobody commands
             sim.step(0.02)
             p.keep_up(None, sim.time_s)
             p.conn.mav.manual_control_send(1, 0, 0, 500, 0, 0)
         ap = sim.autopilot
-        assert ap.armed and ap.mode == MODE_POSCTL and ap.state.pos_enu_m[2] > 2.0    # the failsafe's Position, aloft
+        assert ap.armed and ap.mode == MODE_POSCTL and ap.state.pos_enu_m[2] > 2.0    # Position (failsafe's/pilot's)
         p._go("restarted", sim.time_s)
         f = fly_lockstep(cfg, empty_world, goal, policy, mpc, tmp_path / "second.mcap", hooks=hooks, max_sim_s=150.0,
                          settle_s=0.0, pilot_start=True, sim=sim)
@@ -307,12 +325,17 @@ def test_a_daemon_restarted_mid_air_sends_nothing_until_the_pilot_lands_and_enga
     # the pilot's engage after a new take-off.
     assert not [w for w in second if w[1] == "SET_ATTITUDE_TARGET" and w[0] < m["engage2"]]
     assert [w for w in second if w[1] == "SET_POSITION_TARGET_LOCAL_NED" and m["landed"] < w[0] < m["engage2"]]
-    # Neither daemon ever armed, switched modes, took off or landed: asserted where the commands arrive.
-    assert not [w for w in wire if w[1] == "SET_MODE" or w[2] in FORBIDDEN]
-    assert not [e for e in ap.command_log if e[1] == "onboard"]
+    # No daemon ever armed, switched modes or took off: asserted where the commands arrive; the one exception is the
+    # first daemon's landing on SIGTERM, before the restart.
+    assert not [w for w in second if w[1] == "SET_MODE" or w[2] in FORBIDDEN]
+    onboard = [(t, cmd) for t, link, _, _, cmd, _ in ap.command_log if link == "onboard"]
+    if stop == "kill":
+        assert onboard == []
+    else:
+        assert onboard and all(m["stopped"] <= t < m["taken_back"] and cmd == SET_MODE for t, cmd in onboard), onboard
     codes = r.event_codes()
     assert codes.count("engaged") == 1 and codes.index("preflight_failed") < codes.index("engaged")
-    # ... and told the pilot why it stays out of this flight (STATUSTEXT, forwarded to the ground station).
+    # It told the pilot why it stays out of this flight (STATUSTEXT, forwarded to the ground station).
     assert any("on_ground: landed_state IN_AIR" in e.reason and "already armed" in e.reason for e in r.events)
     assert "on_ground: landed_state IN_AIR" in "".join(p.texts), p.texts      # 50-character chunks, in order
     assert [e for e in r.events if e.code == "engaged"][0].t_s > m["engage2"]
