@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 import pytest
-from test_flight import build_models, mission_goal, small_config
+from test_flight import build_models, mission_goal, small_config, with_autopilot
 
 from mavrl_deploy.clock import ManualClock
 from mavrl_deploy.config import PACKAGE_ROOT
@@ -195,14 +195,14 @@ def bridge_models(tmp_path_factory):
     return build_models(tmp_path_factory.getbasetemp() / "flight-models")
 
 
-def fly_lockstep_with_bridge(model_dir, out):
+def fly_lockstep_with_bridge(model_dir, out, autopilot: str = "px4"):
     """(LockstepFlight, pose-log rows, true (t, x, y, z) after every step): the sim without a camera, the bridge in
     the loop's thread on the sim's clock following the sim's ground-station link over UDP, the daemon's only depth."""
     from mavrl_deploy.dryrun import fly_lockstep, load_policy_and_mpc, lockstep_config
     from mavrl_deploy.sensors.sim import LockstepDepthSource
     from sim_bridge.camera_bridge import CameraBridge, open_bridge_link
 
-    cfg = lockstep_config(small_config())
+    cfg = lockstep_config(with_autopilot(small_config(), autopilot))
     world = generate_world(1, obstacle_free=True)
     policy, mpc = load_policy_and_mpc(cfg, model_dir)
     gcs_port, parts, truth = free_udp_port(), {}, []
@@ -228,9 +228,11 @@ def fly_lockstep_with_bridge(model_dir, out):
 
 
 @pytest.mark.integration
-def test_lockstep_flight_with_the_bridge_following_the_sims_gcs_link(bridge_models, tmp_path):
-    """The flight arrives on the bridge's frames alone, and every frame shows the true pose of its stamp."""
-    f, rows, t = fly_lockstep_with_bridge(bridge_models["goal"], tmp_path)
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_lockstep_flight_with_the_bridge_following_the_sims_gcs_link(bridge_models, tmp_path, autopilot):
+    """The flight arrives on the bridge's frames alone, and every frame shows the true pose of its stamp; on PX4 and on
+    ArduPilot (whose streams start off: the daemon and the bridge each ask for theirs)."""
+    f, rows, t = fly_lockstep_with_bridge(bridge_models["goal"], tmp_path, autopilot)
     assert f.result.phase.value == "done" and "goal_reached" in [e.code.value for e in f.result.events]
     assert f.sim.camera is None and f.sim.frames_rendered == 0 and f.sim.crash is None
     stamps = np.array([r["stamp_boot_s"] for r in rows])
@@ -288,3 +290,52 @@ def test_real_time_dry_run_with_sim_no_camera_and_the_bridge(bridge_models, tmp_
     logged = np.stack([np.interp(stamps[keep], tel[:, 0], tel[:, k]) for k in (1, 2, 3)], axis=1)
     assert keep.sum() > 100 and np.max(np.linalg.norm(pos[keep] - logged, axis=1)) < 0.1
     assert json.loads((out / "summary.json").read_text())["outcome"] == "arrived"
+
+
+@pytest.mark.slow
+@pytest.mark.integration
+@pytest.mark.flaky(reruns=2)
+def test_mavrl_fly_against_sim_no_camera_through_the_bridge(bridge_models, tmp_path):
+    """The three commands as an operator types them: `mavrl sim --no-camera` standing in for PX4 SITL, `mavrl
+    camera-bridge` on its ground-station link, `mavrl fly` on its companion link and the bridge's socket: it arrives."""
+    import shutil
+    import tempfile
+
+    from mavrl_deploy.outcome import EXIT_ARRIVED
+
+    cfg = small_config()
+    cfg_path, world_path = tmp_path / "small.toml", tmp_path / "empty.json"
+    cfg_path.write_text(config_to_toml(cfg))
+    world = generate_world(1, obstacle_free=True)
+    world.save(world_path)
+    goal = mission_goal(world, cfg, 3.0)
+    sock_dir = tempfile.mkdtemp(prefix="mavrl-br-")          # AF_UNIX paths are <= 107 bytes
+    camera, daemon_port, gcs_port = f"unix:{sock_dir}/cam.sock", free_udp_port(), free_udp_port()
+    mavrl = [sys.executable, "-m", "mavrl_deploy.cli"]
+    env = {**os.environ, "PYTHONPATH": str(PACKAGE_ROOT)}
+    logs = {name: open(tmp_path / f"{name}.log", "w") for name in ("sim", "bridge")}
+    sim = subprocess.Popen([*mavrl, "sim", "--world", str(world_path), "--config", str(cfg_path), "--no-camera",
+                            "--listen", "127.0.0.1:0", "--send-to", f"127.0.0.1:{daemon_port}",
+                            "--gcs-send-to", f"127.0.0.1:{gcs_port}"], stdout=logs["sim"], stderr=subprocess.STDOUT,
+                           env=env)
+    bridge = subprocess.Popen([*mavrl, "camera-bridge", "--world", str(world_path), "--config", str(cfg_path),
+                               "--mavlink", f"udpin:127.0.0.1:{gcs_port}", "--camera", camera],
+                              stdout=logs["bridge"], stderr=subprocess.STDOUT, env=env)
+    try:
+        r = subprocess.run([*mavrl, "fly", "--config", str(cfg_path), "--start", "auto", "--mavlink",
+                            f"udpin:127.0.0.1:{daemon_port}", "--camera", camera, "--model", str(bridge_models["goal"]),
+                            "--log-dir", str(tmp_path / "logs"), "--goal", *(f"{g:.3f}" for g in goal)],
+                           capture_output=True, text=True, timeout=240, env=env)
+    finally:
+        for proc in (bridge, sim):
+            proc.terminate()
+            proc.wait(timeout=20)
+        for f in logs.values():
+            f.close()
+        shutil.rmtree(sock_dir, ignore_errors=True)
+    said = {name: (tmp_path / f"{name}.log").read_text() for name in ("sim", "bridge")}
+    assert r.returncode == EXIT_ARRIVED, r.stdout + r.stderr + said["bridge"]
+    assert "mavrl fly: outcome arrived" in r.stdout.strip().splitlines()[-1]
+    assert "camera:  off" in said["sim"] and "Takeoff detected" in said["sim"]
+    frames = int(said["bridge"].split("camera bridge: frames ")[1].split(",")[0])
+    assert frames > 100, said["bridge"]
