@@ -44,6 +44,8 @@ STREAM_REQUEST_EVERY_S = 3.0
 REBOOT_BACKSTEP_S = 1.0
 # The real-time loop waits at most this long for the next datagram.
 IDLE_WAIT_S = 0.005
+# No pose for this long after the last one: say so once (no frames go out meanwhile).
+SILENCE_REPORT_S = 1.0
 
 
 class GcsTelemetryLink(MavlinkLink):
@@ -102,6 +104,7 @@ class CameraBridge:
         self._last_stamp = -math.inf
         self._last_new_stamp = math.nan
         self._next_request_s = -math.inf
+        self._last_pose_recv_s = math.nan
         self._pose_log = None
         self.server: CameraServer | None = None
         try:
@@ -153,8 +156,12 @@ class CameraBridge:
         tm = self.link.telemetry
         self._request_streams(tm, now)
         if tm is None or not math.isfinite(tm.stamp_boot_s) or tm.stamp_boot_s == self._last_new_stamp:
+            if now - self._last_pose_recv_s > SILENCE_REPORT_S:     # NaN before the first pose: never
+                self._last_pose_recv_s = math.nan
+                self._refuse(f"no pose from the autopilot for over {SILENCE_REPORT_S:g} s", count=False)
             return None
         self._last_new_stamp = tm.stamp_boot_s
+        self._last_pose_recv_s = now
         if tm.stamp_boot_s < self._last_stamp - REBOOT_BACKSTEP_S:
             self.stats.reboots += 1
             self._last_seq, self._last_stamp = -1, -math.inf
@@ -199,8 +206,8 @@ class CameraBridge:
         self.stats.stream_requests += 1
         self._next_request_s = now + STREAM_REQUEST_EVERY_S
 
-    def _refuse(self, why: str) -> None:
-        self.stats.refused += 1
+    def _refuse(self, why: str, count: bool = True) -> None:
+        self.stats.refused += count
         if why != self.stats.last_refusal and self._on_refusal is not None:
             self._on_refusal(why)
         self.stats.last_refusal = why

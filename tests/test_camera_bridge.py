@@ -121,20 +121,25 @@ def test_no_heartbeat_and_bad_limits_are_refused():
 # --- the bridge over real UDP --------------------------------------------------------------------------------
 
 
-@pytest.fixture()
-def bridge_on_udp(tmp_path):
-    """(bridge, send(msg), clock): a CameraBridge on a ManualClock listening on a free UDP port, and a sender."""
+def udp_bridge(tmp_path, world):
+    """(bridge, send(msg), clock, wire): a CameraBridge on a ManualClock on a free UDP port, and a sender."""
     from sim_bridge.camera_bridge import CameraBridge, open_bridge_link
 
     cfg, port, clock = small_config(), free_udp_port(), ManualClock(100.0)
-    bridge = CameraBridge(cfg, generate_world(1, obstacle_free=True), open_bridge_link(cfg, f"udpin:127.0.0.1:{port}",
-                          clock), clock, pose_log=tmp_path / "poses.jsonl")
+    bridge = CameraBridge(cfg, world, open_bridge_link(cfg, f"udpin:127.0.0.1:{port}", clock), clock,
+                          pose_log=tmp_path / "poses.jsonl")
     wire, sock = FakeAutopilotWire(), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
     def send(*msgs):
         for m in msgs:
             sock.sendto(wire.encode(m), ("127.0.0.1", port))
         time.sleep(0.02)      # loopback delivery, before the bridge drains its socket
+    return bridge, send, clock, wire, sock
+
+
+@pytest.fixture()
+def bridge_on_udp(tmp_path):
+    bridge, send, clock, wire, sock = udp_bridge(tmp_path, generate_world(1, obstacle_free=True))
     yield bridge, send, clock, wire
     bridge.close()
     sock.close()
@@ -160,11 +165,42 @@ def test_the_bridge_renders_fresh_poses_and_refuses_nan_and_late_ones(bridge_on_
     later = bridge.tick()
     assert later is not None and later.stamp_s == pytest.approx(1.6) and later.seq == 48
     assert bridge.stats.frames == 2 and bridge.stats.refused == 2
+    # then the autopilot falls silent: no frame, and it says so once (not counted as a refused pose)
+    clock.advance(1.5)
+    assert bridge.tick() is None and "no pose from the autopilot" in bridge.stats.last_refusal
+    assert bridge.stats.refused == 2
     assert bridge.stats.stream_requests >= 1       # it asked for the pose streams (ArduPilot sends none unasked)
     bridge.close()
     lines = [json.loads(s) for s in (tmp_path / "poses.jsonl").read_text().splitlines()]
     assert [r["seq"] for r in lines] == [30, 48] and lines[1]["pos_enu_m"] == [1.2, 0.0, 2.0]
     assert lines[0]["clearance_m"] is None      # an obstacle-free world
+
+
+def test_the_pose_log_scores_clearance_and_the_frame_sees_the_obstacle(tmp_path):
+    """The obstacles exist only in the bridge: a trunk 2.5 m ahead shows in the frame at that depth, and a pose inside
+    it is a contact in the pose log and the summary."""
+    from sim_bridge.world.model import World
+
+    trunk = World(cylinders_m=np.array([[3.0, 0.0, 0.5, 6.0]]), boxes_m=np.zeros((0, 7)), ellipsoids_m=np.zeros((0, 6)),
+                  bounds_xy_m=(-10.0, 10.0, -10.0, 10.0), height_limit_m=6.0, start_enu_m=(0.0, 0.0, 0.0),
+                  goal_enu_m=(8.0, 0.0, 2.0))
+    bridge, send, clock, w, sock = udp_bridge(tmp_path, trunk)
+    try:
+        send(w.heartbeat(), w.local_position(1000, (0.0, 0.0, 2.0)), w.attitude(1000))   # facing east, at the trunk
+        frame = bridge.tick()
+        h, wd = frame.depth_mm.shape
+        centre = frame.depth_mm[h // 2 - 2:h // 2 + 3, wd // 2 - 2:wd // 2 + 3].astype(float)
+        assert np.median(centre[centre > 0]) == pytest.approx(2500.0, rel=0.1)
+        clock.advance(0.1)
+        send(w.local_position(1100, (3.2, 0.0, 2.0)), w.attitude(1100))                 # inside the trunk
+        assert bridge.tick() is not None
+    finally:
+        bridge.close()
+        sock.close()
+    rows = [json.loads(s) for s in (tmp_path / "poses.jsonl").read_text().splitlines()]
+    assert [r["clearance_m"] for r in rows] == pytest.approx([2.5, -0.3], abs=1e-3)
+    assert bridge.stats.contacts == 1 and bridge.stats.min_clearance_m == pytest.approx(-0.3, abs=1e-3)
+    assert "closest obstacle -0.30 m, frames in contact 1" in bridge.summary()
 
 
 def test_camera_bridge_cli_refuses_bad_values(tmp_path, capsys):
