@@ -117,6 +117,17 @@ class ProximityWatch:
             self.capping = False
         return False
 
+    def cap_note(self) -> str:
+        """The loop's note for a capping spell's first tick: what is capped, to what, and any turn."""
+        v = self.verdict
+        what = {"depth": "an obstacle", "unknown": "a no-data region where the ground should show",
+                "memory": "an obstacle seen a moment ago"}[v.kind]
+        turn = ("" if v.guide_enu is None else
+                f"; turning {abs(v.guide_angle_deg):.0f} deg {'left' if v.guide_angle_deg > 0 else 'right'} "
+                f"toward a freer direction ({v.guide_limit_m_s:.2f} m/s)")
+        return (f"proximity guard: capping the speed toward {what} {v.distance_m:.2f} m ahead to {v.limit_m_s:.2f} m/s "
+                f"(commanded {v.speed_m_s:.2f} m/s){turn}")
+
     def limited(self, action: PolicyAction, est: StateEstimate) -> PolicyAction:
         """The action with the guard's cap toward the obstacle (unchanged when nothing is capped)."""
         from mavrl_deploy.proximity_guard import guided_action, proximity_limited_action

@@ -184,14 +184,7 @@ class FlightLoop:
         if out.phase != self._phase:
             self._enter_phase(out.phase, now)
         if out.phase == Phase.AVOID and self._proximity.new_cap_spell(now):
-            v = self._proximity.verdict
-            what = {"depth": "an obstacle", "unknown": "a no-data region where the ground should show",
-                    "memory": "an obstacle seen a moment ago"}[v.kind]
-            turn = ("" if v.guide_enu is None else
-                    f"; turning {abs(v.guide_angle_deg):.0f} deg {'left' if v.guide_angle_deg > 0 else 'right'} "
-                    f"toward a freer direction ({v.guide_limit_m_s:.2f} m/s)")
-            self._note(now, EventCode.PROXIMITY, f"proximity guard: capping the speed toward {what} "
-                       f"{v.distance_m:.2f} m ahead to {v.limit_m_s:.2f} m/s (commanded {v.speed_m_s:.2f} m/s){turn}")
+            self._note(now, EventCode.PROXIMITY, self._proximity.cap_note())
         if self._pilot_start:
             if out.phase == Phase.STANDBY and self._engage.state is EngageState.ENGAGED:
                 self._engage.silence("the flight ended without the pilot")   # e.g. telemetry lost: wait for a switch
