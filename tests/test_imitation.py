@@ -72,7 +72,7 @@ def test_expert_config_is_checked():
 
 
 def test_beta_is_cloning_first_then_decays_to_the_student():
-    ic = ImitationConfig(rounds=8, beta_decay_rounds=4)
+    ic = ImitationConfig(rounds=8, beta_decay_rounds=4, dense_rounds=0)
     assert [beta_for_round(r, ic) for r in range(6)] == [1.0, 0.75, 0.5, 0.25, 0.0, 0.0]
 
 
@@ -144,7 +144,7 @@ def test_the_imitation_config_refuses_an_inverted_or_empty_budget():
     with pytest.raises(ValueError, match="expert speed"):
         ImitationConfig(expert_v_min_m_s=0.0)
     with pytest.raises(ValueError, match="rounds"):
-        ImitationConfig(rounds=0)
+        ImitationConfig(rounds=0, dense_rounds=0)
     assert ImitationConfig(expert_v_min_m_s=2.5, expert_v_max_m_s=2.5).expert_v_max_m_s == 2.5  # fixed speed
     with pytest.raises(ValueError, match="dense_rounds"):
         ImitationConfig(rounds=5, dense_rounds=6)
@@ -153,7 +153,7 @@ def test_the_imitation_config_refuses_an_inverted_or_empty_budget():
 def test_the_density_curriculum_takes_the_last_rounds_maps_from_the_dense_range():
     ic = ImitationConfig(rounds=30, dense_rounds=10, radius_m=(2.0, 6.0), dense_radius_m=(2.0, 4.0))
     assert [round_radius_m(r, ic) for r in (0, 19, 20, 29)] == [(2.0, 6.0), (2.0, 6.0), (2.0, 4.0), (2.0, 4.0)]
-    assert {round_radius_m(r, ImitationConfig(rounds=3)) for r in range(3)} == {(2.0, 6.0)}
+    assert {round_radius_m(r, ImitationConfig(rounds=3, dense_rounds=0)) for r in range(3)} == {(2.0, 6.0)}
 
 
 @pytest.mark.slow

@@ -93,13 +93,13 @@ class ImitationConfig:
             raise ValueError(f"imitation: rounds {self.rounds} >= 1, steps_per_round {self.steps_per_round} >= n_envs "
                              f"{self.n_envs} and max_samples {self.max_samples} >= 1 expected")
 
-    rounds: int = 20
+    rounds: int = 30
     steps_per_round: int = 40_000  # env steps collected per round (all envs together)
     n_envs: int = 40
     steps_per_map: int = 100  # per env: a new map every 4,000 steps, as PPO's iterations
     beta_decay_rounds: int = 5  # the expert's share of episodes falls from 1 (round 0) to 0 at this round
     radius_m: tuple[float, float] = (2.0, 6.0)  # Poisson radius U(lo, hi): down to the benchmark's densest 2.1 m
-    dense_rounds: int = 0  # the last this many rounds draw their maps from dense_radius_m (a density curriculum)
+    dense_rounds: int = 10  # the last this many rounds draw their maps from dense_radius_m (a density curriculum)
     dense_radius_m: tuple[float, float] = (2.0, 4.0)
     free_map_share: float = 0.05  # maps without obstacles
     expert_v_min_m_s: float = 1.5  # the expert's speed in the tightest clutter ...
@@ -179,7 +179,7 @@ def tiny_imitation_config(seed: int = 0) -> TrainConfig:
     return dataclasses.replace(
         base, recipe="imitation",
         imitation=ImitationConfig(rounds=2, steps_per_round=80, n_envs=4, steps_per_map=10, beta_decay_rounds=1,
-                                  epochs=2, batch_size=32),
+                                  epochs=2, batch_size=32, dense_rounds=1),
         ppo=dataclasses.replace(base.ppo, warm_start="imitation", critic_warmup_iters=1, log_std_init=-1.2))
 
 
