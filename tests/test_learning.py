@@ -163,6 +163,9 @@ def test_tiny_pipeline_end_to_end_resume_and_publish(tmp_path, capsys):
         assert key in out
     ev = json.loads((run / "eval" / "eval.json").read_text())
     assert set(ev["groups"]) == {"sparse", "dense"} and ev["groups"]["dense"]["episodes"] == 2
+    # The table names the checkpoint as RUN/STAGE/ckpt, never the machine's absolute path.
+    assert ev["checkpoint"] == "run/stage5_ppo/ckpt"
+    assert (run / "eval" / "eval.md").read_text().startswith("Evaluation of run/stage5_ppo/ckpt (200 PPO steps)")
     # An existing run is refused without --resume; with it, stage 5 extends to the new budget.
     assert main(["train", "ppo", "--run-dir", str(run)]) == 1
     assert "--resume" in capsys.readouterr().err

@@ -100,7 +100,9 @@ def evaluate_checkpoint(ckpt_dir: Path, cfg: EvalConfig, out_dir: Path | None = 
         sel = [e for e in all_eps if lo <= e["trav_m"] < hi]
         if sel:
             by_trav[f"trav_{lo:g}-{hi:g}"] = _summarise(sel, [e["trav_m"] for e in sel])
-    result = {"checkpoint": str(ckpt_dir), "num_timesteps": ck.get("training", {}).get("num_timesteps"),
+    training = ck.get("training", {})
+    result = {"checkpoint": checkpoint_name(ckpt_dir), "num_timesteps": training.get("num_timesteps"),
+              "imitation_steps": training.get("imitation_steps"),
               "groups": groups, "by_trav": by_trav, "config": {"episodes_per_group": cfg.episodes_per_group,
                                                                 "maps_per_group": cfg.maps_per_group, "seed": cfg.seed,
                                                                 "groups": [list(g) for g in cfg.groups]},
@@ -111,10 +113,23 @@ def evaluate_checkpoint(ckpt_dir: Path, cfg: EvalConfig, out_dir: Path | None = 
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         write_json(out_dir / "eval.json", result)
-        title = f"Evaluation of {ckpt_dir} ({result['num_timesteps']} PPO steps) on unseen seeded maps"
+        title = f"Evaluation of {result['checkpoint']} ({training_budget(training)}) on unseen seeded maps"
         (out_dir / "eval.md").write_text(title + "\n\n" + "\n".join(lines) + "\n")
         LOG.info("evaluate: wrote %s and %s", out_dir / "eval.json", out_dir / "eval.md")
     return result
+
+
+def checkpoint_name(ckpt_dir: Path) -> str:
+    """The checkpoint as its last three path parts (RUN/STAGE/ckpt): what the table and the model card name, never
+    an absolute path of the machine that evaluated it."""
+    return "/".join(Path(ckpt_dir).resolve().parts[-3:])
+
+
+def training_budget(training: dict[str, Any]) -> str:
+    """What the checkpoint's training cost: PPO steps, or DAgger rounds and steps for an imitation checkpoint."""
+    if training.get("stage") == "imitation":
+        return f"{int(training.get('round', 0)) + 1} DAgger rounds, {training.get('imitation_steps')} imitation steps"
+    return f"{training.get('num_timesteps')} PPO steps"
 
 
 def format_eval(result: dict[str, Any]) -> list[str]:
