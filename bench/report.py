@@ -85,20 +85,20 @@ SECTIONS = (
             "python bench/dry_run_success.py --lockstep --model runs/finetune_hall3/model",
             "The model fine-tuned above, flown on the lockstep bench's 20 forest maps."),
     Section("mavrl_bench_kinematic_summary", "mavrl bench, kinematic mode",
-            "mavrl bench --mode kinematic --maps 6 --trials 5 --stacks default,reactive",
-            "AvoidBench-style: 6 seeded maps in six Poisson-radius groups over r = 2.1-5.3 m (denser = lower TRAV), "
-            "5 goals a map, in the training env; the reactive planner (motion primitives on the same depth image "
+            "mavrl bench --mode kinematic --maps 24 --trials 10 --baseline varying_20=MODEL --variants-root DIR",
+            "AvoidBench-style: 24 seeded maps in six Poisson-radius groups over r = 2.1-5.3 m (denser = lower TRAV), "
+            "10 goals a map (240 trials a stack), in the training env. `default` is the shipped model; "
+            "`varying_20` the same recipe's student after 20 DAgger rounds (before the 10 dense rounds), and "
+            "`fixed_speed` the same 20 rounds with the expert at one speed (3.2 m/s; paper §V-B): the claim's "
+            "pair at equal training budgets; the reactive planner (motion primitives on the same depth image "
             "through the same MPC) is the classical baseline."),
     Section("mavrl_bench_full_summary", "mavrl bench, full mode",
-            "mavrl bench --mode full --maps 6 --trials 5 --stacks default,reactive",
-            "The same 30 trials through the FlightLoop of `mavrl fly` against the lockstep sim (stereo-error camera, "
-            "depth.py, ONNX policy, MPC, MAVLink/UDP, PX4-like autopilot) on a virtual clock."),
-    Section("mavrl_bench_kinematic_variants_summary", "The paper's two claims (kinematic mode)",
-            "mavrl bench --mode kinematic --maps 6 --trials 5 --variants-root runs/bench3_variants",
-            "Variants trained from the shipped model with the same +184,000 PPO steps, map sequence, learning-rate "
-            "continuation and critic warm start: `fixed_speed` (Eq. 5's velocity term replaced by "
-            "lambda_v |v_hor - v_desire|, v_desire = 1.85 m/s, paper §V-B), `current_only` (LSTM retrained to "
-            "reconstruct only I_t), `default_continued` (nothing changed: the budget control)."),
+            "mavrl bench --mode full --maps 12 --trials 5 --stacks default --no-reactive",
+            "60 trials through the FlightLoop of `mavrl fly` against the lockstep sim (stereo-error camera, "
+            "depth.py, ONNX policy, proximity guard, MPC, MAVLink/UDP, PX4-like autopilot) on a virtual clock."),
+    Section("mavrl_bench_full_kinematic_summary", "mavrl bench, kinematic mode on the full mode's trials",
+            "mavrl bench --mode kinematic --maps 12 --trials 5 --stacks default,reactive",
+            "The full mode's 60 trials in the training env: the baseline of the full-minus-kinematic gap."),
 )
 
 
@@ -252,8 +252,9 @@ def render_benchmarks(results: dict[str, dict]) -> str:
         sec = known.get(stem) or Section(stem, stem, f"see bench/README.md ({stem})", "No description in bench/report.py yet.")
         data = results[stem]
         lines += _bench_section(sec, data) if _is_bench_summary(data) else _figures_section(sec, data)
-        if stem == "mavrl_bench_full_summary" and "mavrl_bench_kinematic_summary" in results:
-            lines += _gap_line(data, results["mavrl_bench_kinematic_summary"])
+        same_trials = "mavrl_bench_full_kinematic_summary"
+        if stem == "mavrl_bench_full_summary" and same_trials in results:
+            lines += _gap_line(data, results[same_trials])
     return "\n".join(lines).rstrip() + "\n"
 
 
@@ -302,8 +303,9 @@ def render_readme_table(results: dict[str, dict], model_eval: dict) -> str:
     for stem, mode in (("mavrl_bench_kinematic_summary", "kinematic"), ("mavrl_bench_full_summary", "full")):
         if stem in results:
             t = results[stem]["table"]
-            rows.append((f"`mavrl bench --mode {mode}`, success over {t[results[stem]['stacks'][0]]['all']['trials']} "
-                         "trials", ", ".join(f"{s} {_fixed(t[s]['all']['success'], 3)}" for s in results[stem]["stacks"]),
+            rows.append((f"`mavrl bench --mode {mode}`, success (AGV) over {t[results[stem]['stacks'][0]]['all']['trials']} "
+                         "trials", ", ".join(f"{s} {_fixed(t[s]['all']['success'], 3)} ({_fixed(t[s]['all']['agv_m_s'], 2)} "
+                                             "m/s)" for s in results[stem]["stacks"]),
                          f"`mavrl bench --mode {mode}`", f"bench/results/{stem}.json"))
     if "soak" in results:
         rows.append(("Soak, 10 minutes", f"{_get(results, 'soak', 'soak_missions')} missions, RSS growth "
