@@ -19,10 +19,11 @@ exposure), in world ENU:
 - the envelope: at speed v the vehicle stops within v * latency_s + v^2 / (2 decel_m_s2); it may approach a free
   distance f (obstacle distance minus radius and margin) no faster than
   v_max(f) = decel * (-latency + sqrt(latency^2 + 2 f / decel)).
-- guidance (PX4's CP_GUIDE_ANG): when the flight direction is capped, directions up to guide_angle_deg either
-  side are tried; the freest (the highest cap, the nearest to the commanded one among equals), when freer by
-  GUIDE_GAIN_M_S, is where the action is turned. Without it a policy that keeps pushing toward a trunk beside
-  its path and a guard that keeps stopping it would hover there until the mission times out.
+- guidance (PX4's CP_GUIDE_ANG): when the flight direction is capped by returned points (now or a moment
+  ago, never by a no-data region), directions up to guide_angle_deg either side are tried; the freest (the
+  highest cap, the nearest to the commanded one among equals), when freer by GUIDE_GAIN_M_S, is where the
+  action is turned. Without it a policy that keeps pushing toward a trunk beside its path and a guard that
+  keeps stopping it would hover there until the mission times out.
 `ProximityGuard.check` returns the speed cap along the flight direction, the guided direction if any, and, when
 neither capping nor turning can be met (already inside the margin, or faster than the cap by more than
 BRAKE_EXCESS_M_S), a reason to brake: the flight loop limits the policy's action with the first two and hands
@@ -301,8 +302,8 @@ class ProximityGuard:
             return ProximityVerdict(math.inf, u, math.inf, "", speed)
         free = dist - half
         limit = allowed_speed_m_s(free, p.latency_s, p.decel_m_s2)
-        # Only around an obstacle the camera returns (a no-data region's extent is a guess: never steer by it).
-        guide = self._guide(pos, u, half, limit) if speed > limit and kind == "depth" else None
+        # Only around points the camera returned, now or a moment ago (a no-data region's extent is a guess).
+        guide = self._guide(pos, u, half, limit) if speed > limit and kind != "unknown" else None
         if guide is not None:
             g_dir, g_limit, g_deg = guide
             if g_limit + BRAKE_EXCESS_M_S >= speed:         # turning is enough: no brake
