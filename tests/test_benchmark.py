@@ -393,3 +393,15 @@ def test_claims_are_one_sided_and_every_group_is_holm_adjusted():
     assert any(line.startswith("kinematic_p_holm_current_only_vs_reactive=") for line in lines)
     md = "\n".join(report.markdown_tables(summary, "kinematic"))
     assert "p(>)=" in md and "Holm" in md
+
+
+def test_a_full_mode_trial_flies_on_through_a_brake_and_ends_in_a_landing_failsafe():
+    """The proximity guard brakes and the supervisor resumes: a brake is flying, not the trial's end; a landing,
+    hover or release is (the outcome names it)."""
+    from mavrl_deploy.benchmark.runners import phase_end
+    from mavrl_deploy.records import Phase
+
+    for phase in (Phase.PREFLIGHT, Phase.ARM, Phase.TAKEOFF, Phase.AVOID, Phase.BRAKE):
+        assert phase_end(phase) is None, phase
+    assert phase_end(Phase.LAND) == "failsafe:land" and phase_end(Phase.RELEASED) == "failsafe:released"
+    assert phase_end(Phase.HOVER) == "failsafe:hover"

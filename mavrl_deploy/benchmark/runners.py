@@ -30,6 +30,7 @@ import numpy as np
 
 from mavrl_deploy.benchmark.metrics import TrialMetrics, reference_length_m, score_trajectory
 from mavrl_deploy.benchmark.trial import TrialSpec
+from mavrl_deploy.records import Phase
 
 _CACHE: dict[tuple, Any] = {}
 TRAJ_DT_S = 0.1  # trajectories kept in results at the policy period
@@ -256,9 +257,18 @@ def fly_lockstep_from(cfg, world, goal_enu_m, policy, mpc, log_path: Path, start
                         start_yaw_enu_rad=start_yaw_enu_rad, log_kind="bench").result
 
 
+# A trial flies on through these phases. BRAKE is one of them: the supervisor resumes avoiding once the fault
+# clears (the proximity guard's brakes are part of flying in clutter); one that does not clear lands (LAND).
+FLYING_PHASES = frozenset({Phase.PREFLIGHT, Phase.ARM, Phase.TAKEOFF, Phase.AVOID, Phase.BRAKE})
+
+
+def phase_end(phase: Phase) -> str | None:
+    """How a full-mode trial ends in this flight phase: None while it flies on, else 'failsafe:PHASE'."""
+    return None if phase in FLYING_PHASES else f"failsafe:{phase.value}"
+
+
 def run_trial_full(spec: TrialSpec, keep_trajectory: bool = True) -> TrialResult:
     """One trial through the deployment stack in lockstep (see the module docstring)."""
-    from mavrl_deploy.records import Phase
     from sim_bridge.world.sdf import distance_to_obstacles
 
     _threads()
@@ -273,7 +283,6 @@ def run_trial_full(spec: TrialSpec, keep_trajectory: bool = True) -> TrialResult
     truth_t: list[float] = []
     truth_p: list[np.ndarray] = []
     truth_v: list[np.ndarray] = []
-    flying = (Phase.PREFLIGHT, Phase.ARM, Phase.TAKEOFF, Phase.AVOID)
     radius = cfg.airframe.radius_m
     goal = np.asarray(spec.goal_enu_m, dtype=float)
 
@@ -296,12 +305,12 @@ def run_trial_full(spec: TrialSpec, keep_trajectory: bool = True) -> TrialResult
                 state["collided_t"], state["end"] = t_s, "collision"
             elif np.hypot(*(p[:2] - goal[:2])) <= spec.goal_tolerance_m:
                 state["end"] = "goal"
-            elif phase not in flying:
-                state["end"] = f"failsafe:{phase.value}"
+            elif phase_end(phase) is not None:
+                state["end"] = phase_end(phase)
             elif t_s - state["t_avoid"] > spec.timeout_s:
                 state["end"] = "timeout"
-        elif phase not in flying:
-            state["end"] = f"failsafe:{phase.value}"
+        elif phase_end(phase) is not None:
+            state["end"] = phase_end(phase)
         if state["end"] is not None:
             raise _EndTrial(state["end"])
 
