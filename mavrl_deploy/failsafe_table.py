@@ -55,7 +55,9 @@ FAILSAFE_TABLE: tuple[Failsafe, ...] = (
              "`safety.depth_stale_s`",
              "BRAKE; resume after `brake_recover_s` of health, LAND after `brake_timeout_s`"),
     Failsafe(EventCode.PROXIMITY, "avoid: the proximity guard finds depth or missing ground in the braking envelope "
-             "(a note when it caps the speed)", "speed toward it capped; BRAKE if that cannot stop; resume or LAND"),
+             "(a note when it caps the speed)", "speed toward it capped; around returned points (not a no-data "
+             "region) the flight turned up to `safety.proximity_guide_angle_deg` toward a freer direction (PX4 "
+             "CP_GUIDE_ANG); BRAKE if neither can stop in time; resume or LAND"),
     Failsafe(EventCode.TICK_FAILED, f"{TICK_FAIL_BRAKE} failed ticks 0.5 s apart at most", f"BRAKE (failed ticks too, "
              f"a note); after {TICK_FAIL_LAND_S:g} s LAND (every tick failing: the land mode, a note)"),
     Failsafe(EventCode.BRAKE_TIMEOUT, "still faulty (or, after a fence breach, still moving) after `brake_timeout_s`",

@@ -85,17 +85,16 @@ def test_mpc_rate_steps_stay_inside_the_authority(sih, tmp_path):
 
 
 def _fly_sih(cfg, seed: int, tmp_path: Path):
-    from mavrl_deploy.dryrun import fly_lockstep, lockstep_config, resolve_model, summarize
-    from mavrl_deploy.model_fit import check_model_fits_config
+    from mavrl_deploy.benchmark.reactive import ReactiveConfig, ReactivePolicy
+    from mavrl_deploy.dryrun import fly_lockstep, lockstep_config, summarize
     from mavrl_deploy.mpc.controller import AccelMpc
-    from mavrl_deploy.policy import OnnxPolicy
     from sim_bridge.world.generator import generate_world
 
-    # What the airframe and the MPC deliver, without the proximity guard: with it on, this map in SIH's airframe
-    # brakes every ~2 s and runs out of time (the guard's own tests fly it; its tuning is open).
+    # What the airframe and the MPC deliver to an aggressive avoidance, so the pilot is fixed: the reactive planner
+    # (same depth, same MPC) at 3 m/s with stiff gains, not the shipped model, whose aggression changes with each
+    # training; and without the proximity guard, which would slow it down.
     cfg = lockstep_config(dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, proximity_guard=False)))
-    policy = OnnxPolicy.load(resolve_model("models/default"), cfg.policy)
-    check_model_fits_config(policy.manifest, cfg, str(policy.model_dir))
+    policy = ReactivePolicy(ReactiveConfig(cruise_m_s=3.0, k_v=3.0, brake_m_s2=4.0, k_psi=3.0))
     # solve time as thread CPU time: on a loaded machine a descheduled solve would swap in the fallback
     mpc = AccelMpc(cfg.airframe, cfg.mpc, codegen_dir=tmp_path / "mpc", timer=time.thread_time)
     world = generate_world(seed, poisson_radius_m=4.0)
@@ -113,7 +112,8 @@ def test_sih_airframe_sinks_with_px4_rate_limits_and_arrives_with_the_shipped_on
     s_old, m_old = _fly_sih(old, 7000, tmp_path)
     # the sink: into the geofence floor (the supervisor lands), the ground or an obstacle
     assert s_old.outcome in ("failsafe:geofence", "crashed", "collision"), s_old.outcome
-    assert m_old.saturated_fraction > 0.4, m_old.describe()
+    assert m_old.saturated_fraction > 0.3, m_old.describe()
     s_new, m_new = _fly_sih(sih, 7000, tmp_path)
     assert s_new.outcome == "arrived", (s_new.outcome, s_new.events)
     assert m_new.saturated_fraction < 0.2, (m_new.describe(), m_old.describe())
+    assert m_old.saturated_fraction > 2.0 * m_new.saturated_fraction
