@@ -55,8 +55,9 @@ MEMORY_FRAMES = 32
 MEMORY_BAND_M = 1.5
 # A remembered unknown region is contradicted by the corridor's ground showing this far beyond it.
 UNKNOWN_CONTRADICTION_M = 0.3
-# Remembered unknown regions kept at most (one is added per check that finds one).
-MAX_UNKNOWN_POINTS = 64
+# Remembered unknown regions: points across the corridor where one was found, and how many are kept at most.
+UNKNOWN_POINTS_ACROSS = 5
+MAX_UNKNOWN_POINTS = 160
 # Guidance: directions tried each side (evenly up to guide_angle_deg), and how much higher a cap must be to turn.
 GUIDE_STEPS = 3
 GUIDE_GAIN_M_S = 0.2
@@ -254,17 +255,22 @@ class ProximityGuard:
         # their points in one array: one corridor test per tick however many frames are remembered
         self._memory_points = np.concatenate([f.points_enu_m for f in kept]) if kept else np.zeros((0, 3))
 
-    def _unknown_kept(self, t_s: float, pos: np.ndarray, u: np.ndarray, half: float, shown_to_m: float) -> float:
+    def _unknown_kept(self, t_s: float, pos: np.ndarray, u: np.ndarray, half: float, newest: FramePoints) -> float:
         """The nearest remembered unknown region still ahead in the corridor. Close up, a wall without a return
         hides all the ground in view, so the newest frame alone would place it at the nearest ground it can
-        see; a region found further out stays where it was found while nothing contradicts it (the corridor's
-        ground showing beyond it), and is forgotten memory_s after it was last in the corridor uncontradicted."""
+        see; a region found further out stays where it was found while nothing contradicts it (the ground
+        right behind it showing: beside a wall's edge the corridor's ground shows beyond it, which says
+        nothing of the wall), and is forgotten memory_s after it was last in the corridor uncontradicted."""
+        shown = newest.ground_enu_m[~newest.ground_missing] if len(newest.ground_enu_m) else np.zeros((0, 3))
         kept, nearest = [], math.inf
         for t0, point in self._unknown:
             along, lateral = _along_lateral(point[None], pos, u)
             in_corridor = along[0] > 0.0 and lateral[0] <= half
-            if in_corridor and shown_to_m > along[0] + UNKNOWN_CONTRADICTION_M:
-                continue                                  # the ground beyond it shows: nothing stands there
+            if in_corridor and len(shown):
+                behind = shown[:, :2] - point[:2]
+                on_line = np.abs(behind[:, 0] * u[1] - behind[:, 1] * u[0]) <= UNKNOWN_CONTRADICTION_M
+                if np.any(on_line & (behind[:, 0] * u[0] + behind[:, 1] * u[1] > UNKNOWN_CONTRADICTION_M)):
+                    continue                              # the ground right behind it shows: nothing stands there
             if in_corridor:
                 t0, nearest = t_s, min(nearest, float(along[0]))
             if t_s - t0 <= self.p.memory_s:
@@ -287,9 +293,12 @@ class ProximityGuard:
         dist, kind = corridor_distance_m(newest.points_enu_m, pos, u, half, half), "depth"
         d_unknown, shown_to = missing_ground_distance_m(newest.ground_enu_m, newest.ground_missing, pos, u, half,
                                                         p.unknown_fraction)
-        d_kept = self._unknown_kept(newest.t_s, pos, u, half, shown_to)
+        d_kept = self._unknown_kept(newest.t_s, pos, u, half, newest)
         if math.isfinite(d_unknown) and d_unknown < d_kept - UNKNOWN_CONTRADICTION_M:     # a nearer region
-            self._unknown.append((newest.t_s, pos + np.array([u[0], u[1], 0.0]) * d_unknown))
+            # kept as a line across the corridor's width: a flight that turns or drifts still meets it
+            across = np.array([-u[1], u[0], 0.0])
+            for k in np.linspace(-1.0, 1.0, UNKNOWN_POINTS_ACROSS):
+                self._unknown.append((newest.t_s, pos + np.array([u[0], u[1], 0.0]) * d_unknown + across * k * half))
         d_unknown = min(d_unknown, d_kept)
         if d_unknown < dist:
             dist, kind = d_unknown, "unknown"

@@ -5,7 +5,8 @@
 - a wall without texture, which gives a stereo camera no return at all (its pixels no data, which the network
   reads as far): the guard sees the ground it hides and treats that region as unknown, not free.
 Both end without a collision, hovering or landed, with the guard's `proximity` events in the log. The guard off,
-the same flights collide (`test_..._without_the_guard_...`, the scenario's own check).
+the textureless wall is hit, and the pole field is never crossed (`test_without_the_guard_...`, the scenarios'
+own checks).
 """
 
 from __future__ import annotations
@@ -121,8 +122,15 @@ def test_the_shipped_model_at_a_textureless_wall_is_stopped_by_the_guard(tmp_pat
     assert "no-data region" in reasons, reasons
 
 
-@pytest.mark.parametrize("scene", ["poles", "textureless_wall"])
-def test_without_the_guard_the_shipped_model_collides(tmp_path, shipped, scene):
-    world = pole_field() if scene == "poles" else _world(boxes=[WALL])
-    f = _fly(world, tmp_path, shipped, guard=False, textureless=scene == "textureless_wall")
+def test_without_the_guard_the_shipped_model_collides_with_the_textureless_wall(tmp_path, shipped):
+    f = _fly(_world(boxes=[WALL]), tmp_path, shipped, guard=False, textureless=True)
     assert f.sim.crash is not None, f.codes()
+
+
+def test_without_the_guard_the_pole_field_is_never_crossed(tmp_path, shipped):
+    """The scenario's own check: there is no way through, so without the guard the shipped model either collides
+    or stops short of the poles until the mission times out (it sees enough of a dense field to stop); it never
+    reaches the goal beyond them."""
+    f = _fly(pole_field(), tmp_path, shipped, guard=False)
+    assert f.sim.crash is not None or EventCode.MISSION_TIMEOUT in f.codes(), f.codes()
+    assert f.sim.state.pos_enu_m[0] < 9.0, f.sim.state.pos_enu_m

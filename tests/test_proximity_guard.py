@@ -198,3 +198,23 @@ def test_guidance_turns_the_commanded_velocity_and_never_steers_by_a_no_data_reg
     blind.on_frame(d, K, cam, q, 0.0)
     w = blind.check(POS, [5.0, 0.0, 0.0])
     assert w.kind == "unknown" and w.capped and w.guide_enu is None
+
+
+def test_a_textureless_wall_stays_known_beside_its_edge_where_the_ground_beyond_it_shows():
+    """Flying up to a 3 m wide textureless wall and drifting toward its edge: the corridor there holds ground beside
+    the wall that shows beyond it, which contradicts nothing behind the wall; the region stays, across the width
+    it was found over, and the guard still brakes for it."""
+    wall = world(boxes=[(8.0, 0.0, 2.5, 0.1, 1.5, 2.5, 0.0)])          # face at x = 7.9, y from -1.5 to 1.5
+    g = ProximityGuard(P)
+    for i, x in enumerate((1.0, 2.0, 3.0, 4.0)):
+        pos = np.array([x, 0.0, 2.5])
+        d, cam, q = textureless(wall, world(), pos)
+        g.on_frame(d, K, cam, q, 0.1 * i)
+        g.check(pos, [2.0, 0.0, 0.0])
+    for i, (x, y) in enumerate(((5.0, 0.5), (6.0, 0.9))):
+        pos = np.array([x, y, 2.5])
+        d, cam, q = textureless(wall, world(), pos)
+        g.on_frame(d, K, cam, q, 0.5 + 0.1 * i)
+        v = g.check(pos, [2.0, 0.0, 0.0])
+        assert v.kind == "unknown" and v.distance_m < 7.9 - x + 0.6, (x, y, v)
+    assert g.check(pos, [3.0, 0.0, 0.0]).brake is not None           # 1.9 m ahead at 3 m/s: brake
