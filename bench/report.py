@@ -89,8 +89,9 @@ SECTIONS = (
             "AvoidBench-style: 24 seeded maps in six Poisson-radius groups over r = 2.1-5.3 m (denser = lower TRAV), "
             "10 goals a map (240 trials a stack), in the training env. `default` is the shipped model; "
             "`varying_20` the same recipe's student after 20 DAgger rounds (before the 10 dense rounds), and "
-            "`fixed_speed` the same 20 rounds with the expert at one speed (3.2 m/s; paper §V-B): the claim's "
-            "pair at equal training budgets; the reactive planner (motion primitives on the same depth image "
+            "`fixed_speed` the same 20 rounds with the expert at one speed (2.5 m/s; paper §V-B): the claim's "
+            "pair at equal training budgets, though not at matched mean speed (the fixed-speed student flies "
+            "slower than its expert); the reactive planner (motion primitives on the same depth image "
             "through the same MPC) is the classical baseline."),
     Section("mavrl_bench_full_summary", "mavrl bench, full mode",
             "mavrl bench --mode full --maps 12 --trials 5 --stacks default --no-reactive",
