@@ -53,7 +53,7 @@ WINDOW_HALF_ANGLE_DEG = 12.0
 # and the height band around the camera their points are kept in (wider than any corridor).
 MEMORY_FRAMES = 32
 MEMORY_BAND_M = 1.5
-# A remembered unknown region is contradicted by the corridor's ground showing this far beyond it.
+# A remembered unknown region is contradicted by ground showing this far behind it, within this far of its line.
 UNKNOWN_CONTRADICTION_M = 0.3
 # Remembered unknown regions: points across the corridor where one was found, and how many are kept at most.
 UNKNOWN_POINTS_ACROSS = 5
@@ -291,8 +291,8 @@ class ProximityGuard:
         half = p.radius_m + p.margin_m
         newest = self._frames[-1]
         dist, kind = corridor_distance_m(newest.points_enu_m, pos, u, half, half), "depth"
-        d_unknown, shown_to = missing_ground_distance_m(newest.ground_enu_m, newest.ground_missing, pos, u, half,
-                                                        p.unknown_fraction)
+        d_unknown, _ = missing_ground_distance_m(newest.ground_enu_m, newest.ground_missing, pos, u, half,
+                                                 p.unknown_fraction)
         d_kept = self._unknown_kept(newest.t_s, pos, u, half, newest)
         if math.isfinite(d_unknown) and d_unknown < d_kept - UNKNOWN_CONTRADICTION_M:     # a nearer region
             # kept as a line across the corridor's width: a flight that turns or drifts still meets it
@@ -408,6 +408,4 @@ def proximity_limited_action(accel_heading_m_s2: np.ndarray, yaw_enu_rad: float,
 
 __all__ = ["FREE", "FramePoints", "GuardParams", "ProximityGuard", "ProximityVerdict", "allowed_speed_m_s",
            "corridor_distance_m", "frame_points", "guided_action", "in_view", "missing_ground_distance_m",
-           "proximity_limited_action",
-           "stopping_distance_m",
-           "window_missing_fraction"]
+           "proximity_limited_action", "stopping_distance_m", "window_missing_fraction"]
